@@ -1,0 +1,37 @@
+from setuptools import find_packages, setup
+
+setup(
+    name="torchrl-lamo",
+    version="0.1.0",
+    description="LaMo (Language Models for Motion Control) as TorchRL-native parts: "
+    "a LoRA-adapted pre-trained LM Decision Transformer with an auxiliary language loss.",
+    long_description=open("README.md", encoding="utf-8").read(),
+    long_description_content_type="text/markdown",
+    packages=find_packages(include=["torchrl_lamo", "torchrl_lamo.*"]),
+    package_data={"torchrl_lamo": ["datasets/policies/*"]},
+    python_requires=">=3.10",
+    install_requires=[
+        # torch>=2.4 so that the CPU wheel torch==2.13.0 satisfies the range.
+        "torch>=2.4",
+        "torchrl>=0.15",
+        "tensordict>=0.15",
+        "transformers>=4.46",
+        "peft>=0.17",
+        "safetensors",
+        "gguf",
+        "gymnasium[mujoco]>=1.0",
+        "mujoco",
+        "imageio",  # gymnasium MuJoCo v5 envs import it at make()
+        "minari>=0.5",
+        "h5py",  # minari writes HDF5 datasets with it
+        "tqdm",
+        "matplotlib",
+        "numpy",
+    ],
+    extras_require={
+        "dev": ["pytest", "pytest-timeout"],
+        # WikiText-103 for the paper preset, through Hugging Face datasets.
+        "wikitext": ["datasets"],
+    },
+    entry_points={},
+)

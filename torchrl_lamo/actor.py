@@ -1,0 +1,262 @@
+"""LaMoActor: a Decision Transformer whose transformer is a pre-trained LM.
+
+Per timestep three tokens are fed, interleaved as (return-to-go, state, action);
+the action of step ``t`` is read from the hidden state at the *state* token of
+step ``t``, so it sees R_0..R_t, s_0..s_t and a_0..a_{t-1} only.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from dataclasses import asdict, dataclass, field
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey
+from torch import nn
+
+from .backbones import BackboneConfig, LanguageBackbone, load_backbone
+
+__all__ = ["LaMoConfig", "LaMoActor", "ResidualMLPEmbedding", "MLPActionHead"]
+
+
+class ResidualMLPEmbedding(nn.Module):
+    """LaMo's MLP embedding: ``y = fc2(GELU(fc1 x)) + fc1 x`` (both of width ``hidden``)."""
+
+    def __init__(self, in_features: int, hidden: int):
+        super().__init__()
+        self.fc1 = nn.Linear(in_features, hidden)
+        self.fc2 = nn.Linear(hidden, hidden)
+        self.act = nn.GELU()
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        h = self.fc1(x)
+        return self.fc2(self.act(h)) + h
+
+
+class MLPActionHead(nn.Module):
+    """LaMo's action head: ``fc2(GELU(fc1 h))``, no output squashing."""
+
+    def __init__(self, hidden: int, act_dim: int):
+        super().__init__()
+        self.fc1 = nn.Linear(hidden, hidden)
+        self.fc2 = nn.Linear(hidden, act_dim)
+        self.act = nn.GELU()
+
+    def forward(self, h: torch.Tensor) -> torch.Tensor:
+        return self.fc2(self.act(self.fc1(h)))
+
+
+@dataclass
+class LaMoConfig:
+    """Everything that defines a :class:`LaMoActor` (defaults follow the paper).
+
+    Attributes:
+        obs_dim, act_dim: observation and action sizes.
+        backbone: backbone name (see :class:`~torchrl_lamo.backbones.BackboneConfig`).
+        pretrained: load pre-trained LM weights (``False``: random init, the ablation).
+        n_layers: keep only the first ``n_layers`` LM blocks (``None``: all).
+        finetune: ``"lora"`` (paper), ``"full"`` or ``"frozen"``.
+        lora_rank, lora_alpha, lora_dropout: LoRA on each of Q, K, V.
+        mlp_embedding: residual-MLP token embeddings and MLP head (paper); ``False``
+            gives the linear embeddings and linear + tanh head of the original DT.
+        max_ep_len: size of the timestep embedding table.
+        seed: seed for every random initialisation in the actor.
+    """
+
+    obs_dim: int
+    act_dim: int
+    backbone: str = "gpt2"
+    pretrained: bool = True
+    n_layers: int | None = None
+    finetune: str = "lora"
+    lora_rank: int = 16
+    lora_alpha: float = 32.0
+    lora_dropout: float = 0.1
+    mlp_embedding: bool = True
+    max_ep_len: int = 1000
+    seed: int | None = None
+    lora_target_modules: tuple[str, ...] | None = field(default=None)
+
+    def __post_init__(self):
+        for name in ("obs_dim", "act_dim", "max_ep_len"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or value < 1:
+                raise ValueError(f"LaMoConfig.{name} must be a positive integer, got {value!r}.")
+        if self.finetune not in ("lora", "full", "frozen"):
+            raise ValueError(f"Unknown finetune mode {self.finetune!r}; choose one of 'lora', 'full', 'frozen'.")
+        if self.finetune != "lora" and self.lora_target_modules is not None:
+            raise ValueError("lora_target_modules is only meaningful with finetune='lora'.")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+class LaMoActor(TensorDictModuleBase):
+    """Decision-Transformer actor on a pre-trained language model.
+
+    Reads, over a context of ``K`` steps (batch ``[*B, K]``):
+
+    * ``return_to_go`` ``[*B, K, 1]`` (already divided by the task's scale),
+    * ``observation`` ``[*B, K, obs_dim]`` (normalised),
+    * ``action`` ``[*B, K, act_dim]`` (the action slot of the last step may hold anything),
+    * ``timestep`` ``[*B, K]`` (int), and
+    * ``mask`` ``[*B, K]`` (bool, ``False`` on left padding; optional, default all valid);
+
+    and writes ``action_pred`` ``[*B, K, act_dim]``: the action predicted at every step.
+    Key names are set with ``in_keys``/``out_keys`` style arguments or :meth:`set_keys`.
+
+    Args:
+        config: a :class:`LaMoConfig`.
+        backbone: an already-loaded :class:`LanguageBackbone` (otherwise loaded from ``config``).
+    """
+
+    default_keys = dict(
+        return_to_go="return_to_go",
+        observation="observation",
+        action="action",
+        timestep="timestep",
+        mask="mask",
+        action_pred="action_pred",
+    )
+
+    def __init__(self, config: LaMoConfig, backbone: LanguageBackbone | None = None, **keys: NestedKey):
+        super().__init__()
+        self.config = config
+        if backbone is None:
+            backbone = load_backbone(
+                BackboneConfig(
+                    name=config.backbone, pretrained=config.pretrained, n_layers=config.n_layers, seed=config.seed
+                )
+            )
+        self.backbone = backbone
+        backbone.set_finetune_mode(
+            config.finetune,
+            lora_rank=config.lora_rank,
+            lora_alpha=config.lora_alpha,
+            lora_dropout=config.lora_dropout,
+            target_modules=config.lora_target_modules,
+            seed=config.seed,
+        )
+        hidden = backbone.hidden_size
+        gen_ctx = torch.random.fork_rng(devices=[]) if config.seed is not None else contextlib.nullcontext()
+        with gen_ctx:
+            if config.seed is not None:
+                torch.manual_seed(config.seed + 1)
+            if config.mlp_embedding:
+                self.embed_return = ResidualMLPEmbedding(1, hidden)
+                self.embed_state = ResidualMLPEmbedding(config.obs_dim, hidden)
+                self.embed_action = ResidualMLPEmbedding(config.act_dim, hidden)
+                self.action_head = MLPActionHead(hidden, config.act_dim)
+            else:
+                self.embed_return = nn.Linear(1, hidden)
+                self.embed_state = nn.Linear(config.obs_dim, hidden)
+                self.embed_action = nn.Linear(config.act_dim, hidden)
+                self.action_head = nn.Sequential(nn.Linear(hidden, config.act_dim), nn.Tanh())
+            self.embed_ln = nn.LayerNorm(hidden)
+            # Replaces the LM's own position table; nn.Embedding's default N(0, 1) init.
+            self.embed_timestep = nn.Embedding(config.max_ep_len, hidden)
+        self._keys = dict(self.default_keys)
+        self.set_keys(**keys)
+
+    @classmethod
+    def from_pretrained(cls, backbone: str = "gpt2", *, obs_dim: int, act_dim: int, **kwargs) -> LaMoActor:
+        """Build an actor on backbone ``backbone``; ``kwargs`` go to :class:`LaMoConfig` or are key names."""
+        keys = {k: kwargs.pop(k) for k in list(kwargs) if k in cls.default_keys}
+        return cls(LaMoConfig(obs_dim=obs_dim, act_dim=act_dim, backbone=backbone, **kwargs), **keys)
+
+    # ---------------------------------------------------------------- keys
+    def set_keys(self, **keys: NestedKey) -> LaMoActor:
+        for k, v in keys.items():
+            if k not in self.default_keys:
+                raise KeyError(f"Unknown key {k!r}; settable keys are {sorted(self.default_keys)}.")
+            self._keys[k] = v
+        k = self._keys
+        self.in_keys = [k["return_to_go"], k["observation"], k["action"], k["timestep"], k["mask"]]
+        self.out_keys = [k["action_pred"]]
+        return self
+
+    @property
+    def keys(self) -> dict:
+        return dict(self._keys)
+
+    # ---------------------------------------------------------------- forward
+    def predict(
+        self,
+        return_to_go: torch.Tensor,
+        observation: torch.Tensor,
+        action: torch.Tensor,
+        timestep: torch.Tensor,
+        mask: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """Tensor-level forward; shapes as in the class docstring."""
+        cfg = self.config
+        if observation.shape[-1] != cfg.obs_dim:
+            raise ValueError(f"observation has last dim {observation.shape[-1]}, the actor expects obs_dim={cfg.obs_dim}.")
+        if action.shape[-1] != cfg.act_dim:
+            raise ValueError(f"action has last dim {action.shape[-1]}, the actor expects act_dim={cfg.act_dim}.")
+        if return_to_go.shape[-1] != 1 or return_to_go.dim() != observation.dim():
+            raise ValueError(f"return_to_go must be [*B, K, 1], got {tuple(return_to_go.shape)}.")
+        lead = observation.shape[:-2]
+        K = observation.shape[-2]
+        obs = observation.reshape(-1, K, cfg.obs_dim)
+        B = obs.shape[0]
+        act = action.reshape(B, K, cfg.act_dim).to(obs.dtype)
+        rtg = return_to_go.reshape(B, K, 1).to(obs.dtype)
+        t = timestep.reshape(B, K).long().clamp(0, cfg.max_ep_len - 1)
+        if mask is None:
+            mask = torch.ones(B, K, dtype=torch.bool, device=obs.device)
+        mask = mask.reshape(B, K).bool()
+
+        tokens = torch.stack([self.embed_return(rtg), self.embed_state(obs), self.embed_action(act)], dim=2)
+        hidden = tokens.shape[-1]
+        tokens = self.embed_ln(tokens.reshape(B, 3 * K, hidden))
+        # The timestep embedding is added after the LayerNorm, as in LaMo's code.
+        tokens = tokens + self.embed_timestep(t).repeat_interleave(3, dim=1)
+        attn = mask.repeat_interleave(3, dim=1).long()
+        h = self.backbone.forward_embeds(tokens, attn).reshape(B, K, 3, hidden)
+        pred = self.action_head(h[:, :, 1])
+        # Padded steps carry no information; give them a defined value.
+        pred = pred.masked_fill(~mask[..., None], 0.0)
+        return pred.reshape(*lead, K, cfg.act_dim)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        k = self._keys
+        mask = tensordict.get(k["mask"], None)
+        pred = self.predict(
+            tensordict.get(k["return_to_go"]),
+            tensordict.get(k["observation"]),
+            tensordict.get(k["action"]),
+            tensordict.get(k["timestep"]),
+            mask,
+        )
+        tensordict.set(k["action_pred"], pred)
+        return tensordict
+
+    # ---------------------------------------------------------------- bookkeeping
+    def parameter_counts(self) -> dict[str, int]:
+        """``total``, ``trainable`` and ``backbone_trainable`` parameter counts."""
+        params = list(self.parameters())
+        return {
+            "total": sum(p.numel() for p in params),
+            "trainable": sum(p.numel() for p in params if p.requires_grad),
+            "backbone_trainable": sum(p.numel() for p in self.backbone.parameters() if p.requires_grad),
+            "backbone_total": sum(p.numel() for p in self.backbone.parameters()),
+        }
+
+    def trainable_state_dict(self) -> dict[str, torch.Tensor]:
+        """Only the weights that train (a few MB): what a checkpoint needs."""
+        names = {n for n, p in self.named_parameters() if p.requires_grad}
+        return {n: t for n, t in self.state_dict().items() if n in names}
+
+    def load_trainable_state_dict(self, state: dict[str, torch.Tensor]) -> None:
+        expected = {n for n, p in self.named_parameters() if p.requires_grad}
+        missing, unexpected = expected - set(state), set(state) - expected
+        if missing or unexpected:
+            raise KeyError(
+                f"Checkpoint does not match this actor: missing {sorted(missing)[:5]}, unexpected "
+                f"{sorted(unexpected)[:5]}. Was it saved with the same backbone, finetune mode and dims?"
+            )
+        self.load_state_dict(state, strict=False)
+

@@ -1,0 +1,188 @@
+"""Running a :class:`LaMoActor` as a policy on TorchRL environments.
+
+The policy keeps a rolling context of the last ``K`` steps per environment. The
+context lives *in the tensordict* (under ``"lamo_context"``), declared to the env by
+a :class:`~torchrl.envs.TensorDictPrimer`, the way TorchRL carries recurrent state:
+the policy writes the updated context to ``("next", "lamo_context")``, ``step_mdp``
+moves it to the root, and an env reset zeroes it (mask all ``False``) for exactly the
+envs that reset. So any batch of envs, partial resets included, works with
+``env.rollout`` and with collectors.
+
+Return-to-go bookkeeping uses TorchRL's own transforms: :class:`RewardSum` gives the
+reward collected so far in the episode, :class:`StepCounter` the timestep, and the
+policy computes ``(target_return - episode_reward) / return_scale``, i.e. the target
+decremented by every reward received, per env.
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey
+from torchrl.data import Composite, Unbounded
+from torchrl.envs.transforms import (
+    Compose,
+    DoubleToFloat,
+    ObservationNorm,
+    RewardSum,
+    StepCounter,
+    TensorDictPrimer,
+)
+
+from .actor import LaMoActor
+
+__all__ = ["LaMoInferenceWrapper"]
+
+
+class LaMoInferenceWrapper(TensorDictModuleBase):
+    """Policy wrapper that turns a :class:`LaMoActor` into an env-stepping policy.
+
+    Args:
+        actor: the trained actor.
+        context_len: ``K``, the number of past steps the actor sees.
+        target_return: desired episode return in raw reward units; a float, or a
+            tensor broadcastable to the env batch (one target per env).
+        return_scale: the scale that return-to-go was divided by at training time.
+        action_low, action_high: optional bounds the predicted action is clamped to.
+        observation_key, action_key, episode_reward_key, step_count_key, context_key:
+            tensordict keys.
+
+    Use :meth:`env_transforms` to get the transforms the environment needs.
+    """
+
+    def __init__(
+        self,
+        actor: LaMoActor,
+        *,
+        context_len: int,
+        target_return: float | torch.Tensor,
+        return_scale: float,
+        action_low: float | torch.Tensor | None = None,
+        action_high: float | torch.Tensor | None = None,
+        observation_key: NestedKey = "observation",
+        action_key: NestedKey = "action",
+        episode_reward_key: NestedKey = "episode_reward",
+        step_count_key: NestedKey = "step_count",
+        context_key: str = "lamo_context",
+    ):
+        super().__init__()
+        if context_len < 1:
+            raise ValueError(f"context_len must be >= 1, got {context_len}.")
+        if return_scale <= 0:
+            raise ValueError(f"return_scale must be > 0, got {return_scale}.")
+        self.actor = actor
+        self.context_len = int(context_len)
+        self.return_scale = float(return_scale)
+        self.set_target_return(target_return)
+        self.action_low = None if action_low is None else torch.as_tensor(action_low, dtype=torch.float32)
+        self.action_high = None if action_high is None else torch.as_tensor(action_high, dtype=torch.float32)
+        self.observation_key = observation_key
+        self.action_key = action_key
+        self.episode_reward_key = episode_reward_key
+        self.step_count_key = step_count_key
+        self.context_key = context_key
+        self.in_keys = [observation_key, episode_reward_key, step_count_key, context_key]
+        self.out_keys = [action_key, ("next", context_key)]
+
+    def set_target_return(self, target_return: float | torch.Tensor) -> None:
+        """Change the target (e.g. one per env for a batched evaluation)."""
+        target = torch.as_tensor(target_return, dtype=torch.float32)
+        if target.dim() >= 1 and target.shape[-1] != 1:
+            target = target.unsqueeze(-1)
+        self.target_return = target
+
+    # ------------------------------------------------------------------ env side
+    def context_spec(self) -> Composite:
+        """Spec of the per-env context the env must carry (batch dims added by the env)."""
+        cfg = self.actor.config
+        K = self.context_len
+        return Composite(
+            {
+                self.context_key: Composite(
+                    observation=Unbounded(shape=(K, cfg.obs_dim), dtype=torch.float32),
+                    action=Unbounded(shape=(K, cfg.act_dim), dtype=torch.float32),
+                    return_to_go=Unbounded(shape=(K, 1), dtype=torch.float32),
+                    timestep=Unbounded(shape=(K,), dtype=torch.int64),
+                    mask=Unbounded(shape=(K,), dtype=torch.bool),
+                    shape=(),
+                )
+            }
+        )
+
+    def primer(self) -> TensorDictPrimer:
+        """A :class:`TensorDictPrimer` that declares the context and zeroes it on reset."""
+        return TensorDictPrimer(self.context_spec(), default_value=0, expand_specs=True)
+
+    def env_transforms(
+        self,
+        obs_loc: torch.Tensor | None = None,
+        obs_scale: torch.Tensor | None = None,
+        max_steps: int | None = None,
+        double_to_float: bool = True,
+    ) -> Compose:
+        """Transforms for a TorchRL env: float obs, optional normalisation, step counter,
+        episode-reward sum (for the return-to-go) and the context primer."""
+        transforms = []
+        if double_to_float:
+            transforms.append(DoubleToFloat())
+        if obs_loc is not None or obs_scale is not None:
+            if obs_loc is None or obs_scale is None:
+                raise ValueError("Pass both obs_loc and obs_scale (the dataset's mean and std), or neither.")
+            # ObservationNorm computes (obs - loc) / scale with standard_normal=True.
+            transforms.append(
+                ObservationNorm(
+                    loc=torch.as_tensor(obs_loc, dtype=torch.float32),
+                    scale=torch.as_tensor(obs_scale, dtype=torch.float32),
+                    in_keys=[self.observation_key],
+                    standard_normal=True,
+                )
+            )
+        transforms.append(StepCounter(max_steps=max_steps, step_count_key=self.step_count_key))
+        transforms.append(RewardSum(in_keys=["reward"], out_keys=[self.episode_reward_key]))
+        transforms.append(self.primer())
+        return Compose(*transforms)
+
+    # ------------------------------------------------------------------ policy
+    @torch.no_grad()
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        ctx = tensordict.get(self.context_key)
+        obs = tensordict.get(self.observation_key)
+        device = obs.device
+        steps = tensordict.get(self.step_count_key).reshape(obs.shape[:-1]).long()
+        ep_reward = tensordict.get(self.episode_reward_key).reshape(*obs.shape[:-1], 1)
+        target = self.target_return.to(device)
+        rtg = (target - ep_reward) / self.return_scale
+
+        cfg = self.actor.config
+        nb = len(ctx.batch_size)
+        new_ctx = TensorDict(
+            observation=_push(ctx.get("observation"), obs.to(torch.float32), nb),
+            action=_push(ctx.get("action"), torch.zeros(*obs.shape[:-1], cfg.act_dim, device=device), nb),
+            return_to_go=_push(ctx.get("return_to_go"), rtg.to(torch.float32), nb),
+            timestep=_push(ctx.get("timestep"), steps, nb),
+            mask=_push(ctx.get("mask"), torch.ones(obs.shape[:-1], dtype=torch.bool, device=device), nb),
+            batch_size=ctx.batch_size,
+        )
+        pred = self.actor.predict(
+            new_ctx.get("return_to_go"),
+            new_ctx.get("observation"),
+            new_ctx.get("action"),
+            new_ctx.get("timestep"),
+            new_ctx.get("mask"),
+        )
+        action = pred[..., -1, :]
+        if self.action_low is not None or self.action_high is not None:
+            low = None if self.action_low is None else self.action_low.to(device)
+            high = None if self.action_high is None else self.action_high.to(device)
+            action = action.clamp(low, high)
+        new_ctx.get("action")[..., -1, :] = action
+        tensordict.set(self.action_key, action)
+        tensordict.set(("next", self.context_key), new_ctx)
+        return tensordict
+
+
+def _push(old: torch.Tensor, new: torch.Tensor, batch_ndim: int) -> torch.Tensor:
+    """Drop the oldest step of ``old`` ``[*B, K, *F]`` and append ``new`` ``[*B, *F]``."""
+    k = old.shape[batch_ndim]
+    return torch.cat([old.narrow(batch_ndim, 1, k - 1), new.unsqueeze(batch_ndim).to(old.dtype)], dim=batch_ndim)

@@ -1,0 +1,128 @@
+"""LaMoLoss: masked action MSE plus the auxiliary language-modelling term."""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.utils import NestedKey
+from torchrl.objectives import LossModule
+
+from .actor import LaMoActor
+
+__all__ = ["LaMoLoss"]
+
+
+class LaMoLoss(LossModule):
+    """LaMo's objective as a TorchRL :class:`~torchrl.objectives.LossModule`.
+
+    ``loss_action`` is the MSE between the actor's predicted and the dataset's
+    actions over valid (unpadded) steps. ``loss_language`` is ``lm_weight`` times the
+    next-token cross-entropy of a token batch sent through the *same* adapted LM
+    blocks with the LM's own (frozen) token embedding and head. The total loss is the
+    sum of the ``loss_*`` entries; ``language_ce`` (unweighted, detached) is logged
+    beside them and must not be summed.
+
+    Args:
+        actor_network: the :class:`LaMoActor` being trained.
+        lm_weight: lambda, the language-term weight (paper: 0, 0.1 or 1). With 0 no
+            language forward runs at all.
+        language_batches: an iterable of ``LongTensor [n, T]`` token blocks (for
+            example :class:`torchrl_lamo.datasets.LanguageCorpus` batches); one batch is
+            drawn per call. A batch can also be passed explicitly to :meth:`forward`.
+        lm_chunk_size: tokens per logits chunk in the language loss (memory knob).
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Configurable tensordict keys (``loss.set_keys(...)``).
+
+        Attributes:
+            action_target: dataset action ``[*B, K, act_dim]``. Default ``"action"``.
+            action_pred: the actor's prediction. Default ``"action_pred"``.
+            mask: valid-step mask ``[*B, K]``. Default ``"mask"``.
+        """
+
+        action_target: NestedKey = "action"
+        action_pred: NestedKey = "action_pred"
+        mask: NestedKey = "mask"
+
+    default_keys = _AcceptedKeys
+    tensor_keys: _AcceptedKeys
+
+    def __init__(
+        self,
+        actor_network: LaMoActor,
+        *,
+        lm_weight: float = 0.0,
+        language_batches: Iterable[torch.Tensor] | None = None,
+        lm_chunk_size: int = 1024,
+    ):
+        super().__init__()
+        if not isinstance(actor_network, LaMoActor):
+            raise TypeError(f"LaMoLoss needs a LaMoActor, got {type(actor_network).__name__}.")
+        if lm_weight < 0:
+            raise ValueError(f"lm_weight must be >= 0, got {lm_weight}.")
+        # A plain submodule (not functionalised): the LM's tied weights and peft layers
+        # must stay exactly as Hugging Face built them.
+        self.actor_network = actor_network
+        self.lm_weight = float(lm_weight)
+        self.lm_chunk_size = lm_chunk_size
+        self._language_iter: Iterator[torch.Tensor] | None = None
+        if language_batches is not None:
+            self.set_language_batches(language_batches)
+
+    def set_language_batches(self, language_batches: Iterable[torch.Tensor]) -> None:
+        self._language_iter = iter(language_batches)
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        pass
+
+    @property
+    def in_keys(self):
+        keys = set(self.actor_network.in_keys)
+        keys.update([self.tensor_keys.action_target, self.tensor_keys.mask])
+        return sorted(keys, key=str)
+
+    @property
+    def out_keys(self):
+        return ["loss_action", "loss_language", "language_ce"]
+
+    def forward(self, tensordict: TensorDictBase, language_input_ids: torch.Tensor | None = None) -> TensorDict:
+        # Predict only on a shallow copy so the caller's batch is not mutated.
+        td = self.actor_network(tensordict.copy())
+        pred = td.get(self.tensor_keys.action_pred)
+        target = tensordict.get(self.tensor_keys.action_target).to(pred.dtype)
+        mask = tensordict.get(self.tensor_keys.mask, None)
+        if mask is None:
+            mask = torch.ones(pred.shape[:-1], dtype=torch.bool, device=pred.device)
+        mask = mask.to(pred.device).bool()
+        err = (pred - target).pow(2).sum(-1)
+        n_valid = mask.sum().clamp_min(1) * pred.shape[-1]
+        loss_action = torch.where(mask, err, torch.zeros_like(err)).sum() / n_valid
+        out = TensorDict(loss_action=loss_action, batch_size=[])
+
+        if self.lm_weight > 0:
+            ids = language_input_ids if language_input_ids is not None else self._next_language_batch()
+            ids = ids.to(pred.device, non_blocking=True)
+            ce = self.actor_network.backbone.language_loss(ids, chunk_size=self.lm_chunk_size)
+            out.set("loss_language", self.lm_weight * ce)
+            out.set("language_ce", ce.detach())
+        else:
+            zero = loss_action.new_zeros(())
+            out.set("loss_language", zero)
+            out.set("language_ce", zero)
+        return out
+
+    def _next_language_batch(self) -> torch.Tensor:
+        if self._language_iter is None:
+            raise RuntimeError(
+                "lm_weight > 0 but no language data: pass language_batches=... to LaMoLoss, call "
+                "set_language_batches(...), or pass language_input_ids to forward()."
+            )
+        try:
+            return next(self._language_iter)
+        except StopIteration as err:
+            raise RuntimeError("The language batch iterator is exhausted; give LaMoLoss an endless iterator.") from err
