@@ -1,0 +1,76 @@
+"""``python -m torchrl_lamo.datasets`` command line.
+
+    python -m torchrl_lamo.datasets train-policy hopper [--steps N] [--seed S]
+    python -m torchrl_lamo.datasets generate hopper-medium [--transitions N] [--seed S] [--out DIR]
+    python -m torchrl_lamo.datasets info hopper-medium
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m torchrl_lamo.datasets", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest="cmd", required=True)
+
+    g = sub.add_parser("generate", help="generate a medium dataset from the committed behaviour policy")
+    g.add_argument("name", help="hopper-medium, halfcheetah-medium or walker2d-medium")
+    g.add_argument("--transitions", type=int, default=1_000_000, help="minimum transitions (whole episodes)")
+    g.add_argument("--seed", type=int, default=0)
+    g.add_argument("--out", default=None, help="Minari datasets root (default $MINARI_DATASETS_PATH or ~/.minari/datasets)")
+    g.add_argument("--policy", default=None, help="a policy .safetensors instead of the committed one")
+    g.add_argument("--num-envs", type=int, default=32)
+
+    t = sub.add_parser("train-policy", help="train (or resume) a SAC behaviour policy to D4RL-medium level")
+    t.add_argument("task", help="hopper, halfcheetah or walker2d")
+    t.add_argument("--steps", type=int, default=1_000_000, help="max environment steps")
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--workdir", default=None, help="checkpoint/log folder (default runs/behavior/<task>)")
+    t.add_argument("--out-dir", default=None, help="where the actor + card go (default: the package's policies/)")
+    t.add_argument("--eval-every", type=int, default=2500)
+    t.add_argument("--eval-episodes", type=int, default=20)
+    t.add_argument("--threads", type=int, default=1)
+
+    i = sub.add_parser("info", help="where a dataset resolves, its size, mean return and normalised score")
+    i.add_argument("name")
+    i.add_argument("--ratio", type=float, default=1.0)
+    i.add_argument("--seed", type=int, default=0)
+
+    args = parser.parse_args(argv)
+    from ..tasks import get_task
+
+    try:
+        if args.cmd == "generate":
+            from .generate import generate_dataset
+
+            path = generate_dataset(args.name, transitions=args.transitions, seed=args.seed, out=args.out,
+                                    policy_file=args.policy, num_envs=args.num_envs)
+            from .buffer import LaMoReplayBuffer
+
+            rb = LaMoReplayBuffer(str(path), task=get_task(args.name))
+            print(json.dumps({"path": str(path), **{k: v for k, v in rb.info().items() if k != "kept_episode_ids"}}, indent=2))
+        elif args.cmd == "train-policy":
+            from .behavior import train_policy
+
+            res = train_policy(args.task, steps=args.steps, seed=args.seed, workdir=args.workdir,
+                               out_dir=args.out_dir, eval_every=args.eval_every,
+                               eval_episodes=args.eval_episodes, num_threads=args.threads)
+            print(json.dumps({k: v for k, v in (res or {}).items() if k != "eval_history"}, indent=2, default=str))
+        elif args.cmd == "info":
+            from .buffer import LaMoReplayBuffer
+
+            rb = LaMoReplayBuffer(args.name, ratio=args.ratio, seed=args.seed)
+            info = rb.info()
+            info["kept_episode_ids"] = f"{len(info['kept_episode_ids'])} ids"
+            print(json.dumps(info, indent=2))
+    except (ValueError, FileNotFoundError, FileExistsError, RuntimeError, ImportError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,432 @@
+"""Behaviour policies for the "medium" datasets: SAC trained with TorchRL's own parts.
+
+D4RL made its "medium" MuJoCo datasets by training SAC and stopping it early, at
+about a third of expert performance, then rolling that policy out for 1M steps.
+This module does the same on the gymnasium ``-v5`` environments:
+
+* environment: :class:`torchrl.envs.GymEnv` + ``DoubleToFloat``;
+* actor: an MLP -> ``NormalParamExtractor`` -> :class:`~torchrl.modules.ProbabilisticActor`
+  with a ``TanhNormal`` distribution; critic: two Q networks (:class:`~torchrl.modules.ValueOperator`);
+* objective: :class:`torchrl.objectives.SACLoss` (learned temperature) with
+  :class:`torchrl.objectives.SoftUpdate` target networks;
+* data: :class:`torchrl.collectors.Collector` and a
+  :class:`torchrl.data.ReplayBuffer` over a ``LazyTensorStorage``.
+
+Training stops as soon as an evaluation (20 episodes of the *stochastic* policy,
+the one that generates the data) has a mean return inside the task's medium band
+(:attr:`torchrl_lamo.tasks.Task.medium_band`). It is resumable: a checkpoint
+(networks, optimisers, temperature, replay buffer, RNG states, log) is written
+atomically every ``--save-every`` frames and when the process gets SIGTERM/SIGINT,
+so ``timeout 550 python -m torchrl_lamo.datasets train-policy hopper`` can be
+repeated until it reports success. The result is the actor only, as safetensors,
+plus a JSON card, under ``torchrl_lamo/datasets/policies/<task>-medium.*``.
+"""
+from __future__ import annotations
+
+import csv
+import json
+import os
+import platform
+import shutil
+import signal
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from ..tasks import Task, get_task
+
+__all__ = [
+    "POLICY_DIR",
+    "make_actor_net",
+    "load_policy",
+    "policy_path",
+    "BatchedPolicy",
+    "evaluate_policy",
+    "train_policy",
+]
+
+POLICY_DIR = Path(__file__).resolve().parent / "policies"
+HIDDEN = (256, 256)
+
+
+def policy_path(task: Task | str) -> tuple[Path, Path]:
+    """Paths of the committed ``(safetensors, card json)`` for a task's medium policy."""
+    task = get_task(task) if isinstance(task, str) else task
+    stem = POLICY_DIR / f"{task.name}-medium"
+    return stem.with_suffix(".safetensors"), stem.with_suffix(".json")
+
+
+def make_actor_net(obs_dim: int, act_dim: int, hidden=HIDDEN) -> nn.Module:
+    """The actor's parameter network: ``obs -> (loc, scale)`` of a TanhNormal."""
+    from tensordict.nn import NormalParamExtractor
+    from torchrl.modules import MLP
+
+    return nn.Sequential(
+        MLP(in_features=obs_dim, out_features=2 * act_dim, num_cells=list(hidden), activation_class=nn.ReLU),
+        NormalParamExtractor(scale_mapping="biased_softplus_1.0", scale_lb=1e-4),
+    )
+
+
+class BatchedPolicy:
+    """A loaded behaviour policy acting on numpy observation batches.
+
+    ``act(obs[N, obs_dim], generator) -> actions[N, act_dim]`` samples
+    ``tanh(loc + scale * eps)`` (the SAC TanhNormal policy, as during training)
+    or ``tanh(loc)`` when ``deterministic=True``.
+    """
+
+    def __init__(self, net: nn.Module, deterministic: bool = False):
+        self.net = net.eval()
+        self.deterministic = deterministic
+
+    @torch.no_grad()
+    def act(self, obs: np.ndarray, generator: torch.Generator | None = None) -> np.ndarray:
+        x = torch.as_tensor(obs, dtype=torch.float32)
+        loc, scale = self.net(x)
+        if self.deterministic:
+            a = torch.tanh(loc)
+        else:
+            eps = torch.randn(loc.shape, generator=generator, dtype=loc.dtype)
+            a = torch.tanh(loc + scale * eps)
+        return a.numpy().astype(np.float64)
+
+
+def load_policy(task: Task | str, path: str | os.PathLike | None = None, deterministic: bool = False) -> BatchedPolicy:
+    """Load a committed (or given) actor checkpoint as a :class:`BatchedPolicy`."""
+    from safetensors.torch import load_file
+
+    task = get_task(task) if isinstance(task, str) else task
+    st_path = Path(path) if path is not None else policy_path(task)[0]
+    if not st_path.exists():
+        raise FileNotFoundError(
+            f"no behaviour policy for {task.name!r} at {st_path}; train one with "
+            f"`python -m torchrl_lamo.datasets train-policy {task.name}`"
+        )
+    try:
+        state = load_file(str(st_path))
+    except Exception as err:  # corrupt file
+        raise RuntimeError(f"could not read policy checkpoint {st_path}: {err}") from err
+    w0 = state["0.0.weight"]
+    wl = [k for k in state if k.endswith(".weight")]
+    last = state[sorted(wl, key=lambda k: int(k.split(".")[1]))[-1]]
+    net = make_actor_net(w0.shape[1], last.shape[0] // 2)
+    net.load_state_dict(state)
+    return BatchedPolicy(net, deterministic=deterministic)
+
+
+def _make_gym_env(env_id: str):
+    import gymnasium as gym
+
+    return gym.make(env_id)
+
+
+def evaluate_policy(
+    policy: BatchedPolicy,
+    env_id: str,
+    num_episodes: int = 20,
+    seed: int = 0,
+    max_steps: int | None = None,
+) -> np.ndarray:
+    """Run ``num_episodes`` episodes, all envs stepped together with one batched
+    policy call per step; returns the undiscounted episode returns (numpy).
+
+    Episode ``i`` is reset with seed ``seed + i``; action noise uses a torch
+    generator seeded with ``seed``.
+    """
+    envs = [_make_gym_env(env_id) for _ in range(num_episodes)]
+    gen = torch.Generator().manual_seed(seed)
+    obs = np.stack([e.reset(seed=seed + i)[0] for i, e in enumerate(envs)])
+    returns = np.zeros(num_episodes)
+    alive = np.ones(num_episodes, dtype=bool)
+    steps = 0
+    while alive.any():
+        idx = np.flatnonzero(alive)
+        act = policy.act(obs[idx], gen)
+        for j, i in enumerate(idx):
+            o, r, term, trunc, _ = envs[i].step(act[j])
+            returns[i] += r
+            obs[i] = o
+            if term or trunc:
+                alive[i] = False
+        steps += 1
+        if max_steps is not None and steps >= max_steps:
+            break
+    for e in envs:
+        e.close()
+    return returns
+
+
+# --------------------------------------------------------------------------- training
+
+def _build(task: Task, seed: int):
+    from tensordict.nn import TensorDictModule
+    from torchrl.envs import DoubleToFloat, GymEnv, TransformedEnv
+    from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
+    from torchrl.objectives import SACLoss
+
+    env = TransformedEnv(GymEnv(task.env_id), DoubleToFloat())
+    env.set_seed(seed)
+    obs_dim = env.observation_spec["observation"].shape[-1]
+    act_dim = env.action_spec.shape[-1]
+    net = make_actor_net(obs_dim, act_dim)
+    actor = ProbabilisticActor(
+        TensorDictModule(net, in_keys=["observation"], out_keys=["loc", "scale"]),
+        in_keys=["loc", "scale"],
+        spec=env.action_spec,
+        distribution_class=TanhNormal,
+        distribution_kwargs={"low": env.action_spec.space.low, "high": env.action_spec.space.high},
+        return_log_prob=False,
+    )
+    qnet = ValueOperator(
+        MLP(in_features=obs_dim + act_dim, out_features=1, num_cells=list(HIDDEN), activation_class=nn.ReLU),
+        in_keys=["observation", "action"],
+    )
+    loss = SACLoss(actor, qnet, num_qvalue_nets=2, loss_function="l2", alpha_init=1.0, target_entropy="auto")
+    loss.make_value_estimator(gamma=0.99)
+    return env, net, actor, loss, obs_dim, act_dim
+
+
+def _versions() -> dict:
+    import gymnasium
+    import mujoco
+    import tensordict
+    import torchrl
+
+    return {
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+        "torchrl": torchrl.__version__,
+        "tensordict": tensordict.__version__,
+        "gymnasium": gymnasium.__version__,
+        "mujoco": mujoco.__version__,
+        "numpy": np.__version__,
+    }
+
+
+def _atomic_torch_save(obj, path: Path):
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def _atomic_json(obj, path: Path):
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=2))
+    os.replace(tmp, path)
+
+
+def train_policy(
+    task_name: str,
+    steps: int = 1_000_000,
+    seed: int = 0,
+    workdir: str | os.PathLike | None = None,
+    out_dir: str | os.PathLike | None = None,
+    eval_every: int = 2500,
+    eval_episodes: int = 20,
+    save_every: int = 10_000,
+    init_random_frames: int = 5000,
+    frames_per_batch: int = 100,
+    batch_size: int = 256,
+    lr: float = 3e-4,
+    band: tuple[float, float] | None = None,
+    num_threads: int = 1,
+) -> dict:
+    """Train (or resume training) a SAC behaviour policy until an evaluation lands
+    in the medium band or ``steps`` environment steps are done.
+
+    Returns a summary dict; on success the actor (safetensors) and card (JSON) are
+    written to ``out_dir`` (default: the package's ``policies/`` folder).
+    """
+    from safetensors.torch import save_file
+    from tqdm.auto import tqdm
+    from torchrl.collectors import Collector
+    from torchrl.data import LazyTensorStorage, ReplayBuffer
+    from torchrl.objectives import SoftUpdate
+
+    torch.set_num_threads(num_threads)
+    task = get_task(task_name)
+    band = tuple(band) if band is not None else task.medium_band
+    workdir = Path(workdir or Path("runs") / "behavior" / task.name)
+    workdir.mkdir(parents=True, exist_ok=True)
+    out_dir = Path(out_dir) if out_dir is not None else POLICY_DIR
+    ckpt_path = workdir / "checkpoint.pt"
+    rb_dir = workdir / "replay_buffer"
+    log_path = workdir / "log.csv"
+
+    torch.manual_seed(seed)
+    np.random.seed(seed)
+    env, net, actor, loss, obs_dim, act_dim = _build(task, seed)
+    updater = SoftUpdate(loss, tau=0.005)
+    opt_actor = torch.optim.Adam(loss.actor_network_params.flatten_keys().values(), lr=lr)
+    opt_q = torch.optim.Adam(loss.qvalue_network_params.flatten_keys().values(), lr=lr)
+    opt_alpha = torch.optim.Adam([loss.log_alpha], lr=lr)
+    rb = ReplayBuffer(storage=LazyTensorStorage(min(steps, 1_000_000)), batch_size=batch_size)
+
+    state = {"frames": 0, "updates": 0, "wall_s": 0.0, "evals": [], "done": False, "next_eval": eval_every}
+    if ckpt_path.exists():
+        ck = torch.load(ckpt_path, weights_only=False)
+        loss.load_state_dict(ck["loss"])
+        opt_actor.load_state_dict(ck["opt_actor"])
+        opt_q.load_state_dict(ck["opt_q"])
+        opt_alpha.load_state_dict(ck["opt_alpha"])
+        torch.set_rng_state(ck["torch_rng"])
+        np.random.set_state(ck["np_rng"])
+        state = ck["state"]
+        if rb_dir.exists():
+            rb.loads(rb_dir)
+        print(f"[train-policy] resumed {task.name} at {state['frames']} frames ({len(rb)} in buffer)")
+    if state.get("done"):
+        print(f"[train-policy] {task.name} already finished: {state.get('result')}")
+        return state.get("result", {})
+
+    def save_checkpoint():
+        tmp_rb = workdir / "replay_buffer.tmp"
+        if tmp_rb.exists():
+            shutil.rmtree(tmp_rb)
+        rb.dumps(tmp_rb)
+        old = workdir / "replay_buffer.old"
+        if rb_dir.exists():
+            os.replace(rb_dir, old)
+        os.replace(tmp_rb, rb_dir)
+        if old.exists():
+            shutil.rmtree(old)
+        _atomic_torch_save(
+            {
+                "loss": loss.state_dict(),
+                "opt_actor": opt_actor.state_dict(),
+                "opt_q": opt_q.state_dict(),
+                "opt_alpha": opt_alpha.state_dict(),
+                "torch_rng": torch.get_rng_state(),
+                "np_rng": np.random.get_state(),
+                "state": state,
+            },
+            ckpt_path,
+        )
+
+    stop = {"flag": False}
+
+    def _handler(signum, frame):
+        stop["flag"] = True
+
+    old_handlers = {s: signal.signal(s, _handler) for s in (signal.SIGTERM, signal.SIGINT)}
+
+    remaining = steps - state["frames"]
+    collector = Collector(
+        env,
+        actor,
+        frames_per_batch=frames_per_batch,
+        total_frames=max(remaining, frames_per_batch),
+        init_random_frames=max(0, init_random_frames - state["frames"]),
+        auto_register_policy_transforms=False,
+    )
+    new_log = not log_path.exists()
+    logf = open(log_path, "a", newline="")
+    logw = csv.writer(logf)
+    if new_log:
+        logw.writerow(["frames", "updates", "wall_s", "eval_mean", "eval_std", "alpha", "loss_q", "loss_actor"])
+    result = None
+    pbar = tqdm(total=steps, initial=state["frames"], desc=f"SAC {task.name}", unit="step", smoothing=0.05)
+    t_last = time.time()
+    last_save = state["frames"]
+    metrics = {}
+    try:
+        for batch in collector:
+            rb.extend(batch.reshape(-1).cpu())
+            n = batch.numel()
+            state["frames"] += n
+            if state["frames"] >= init_random_frames:
+                for _ in range(n):
+                    sample = rb.sample()
+                    out = loss(sample)
+                    opt_q.zero_grad(set_to_none=True)
+                    opt_actor.zero_grad(set_to_none=True)
+                    opt_alpha.zero_grad(set_to_none=True)
+                    (out["loss_qvalue"] + out["loss_actor"] + out["loss_alpha"]).backward()
+                    opt_q.step()
+                    opt_actor.step()
+                    opt_alpha.step()
+                    updater.step()
+                    state["updates"] += 1
+                metrics = {
+                    "alpha": float(out["alpha"].detach()),
+                    "loss_q": float(out["loss_qvalue"].detach()),
+                    "loss_actor": float(out["loss_actor"].detach()),
+                }
+            pass  # same process, the collector acts with the live actor
+            now = time.time()
+            state["wall_s"] += now - t_last
+            t_last = now
+            pbar.update(n)
+            if metrics:
+                pbar.set_postfix(alpha=f"{metrics['alpha']:.3f}", last_eval=state["evals"][-1]["mean"] if state["evals"] else None)
+            if state["frames"] >= state["next_eval"]:
+                state["next_eval"] += eval_every
+                rets = evaluate_policy(BatchedPolicy(net), task.env_id, eval_episodes, seed=10_000 + seed)
+                ev = {"frames": state["frames"], "mean": float(rets.mean()), "std": float(rets.std()), "wall_s": state["wall_s"]}
+                state["evals"].append(ev)
+                logw.writerow([state["frames"], state["updates"], round(state["wall_s"], 1), ev["mean"], ev["std"],
+                               metrics.get("alpha"), metrics.get("loss_q"), metrics.get("loss_actor")])
+                logf.flush()
+                tqdm.write(f"[train-policy] {task.name} frames={state['frames']} eval {ev['mean']:.1f} ± {ev['std']:.1f}")
+                if band[0] <= ev["mean"] <= band[1]:
+                    result = _finish(task, net, state, ev, seed, out_dir, rets, save_file)
+                    state["done"] = True
+                    state["result"] = result
+                    save_checkpoint()
+                    break
+            if state["frames"] - last_save >= save_every:
+                save_checkpoint()
+                last_save = state["frames"]
+            if stop["flag"]:
+                tqdm.write("[train-policy] interrupted: saving checkpoint")
+                break
+            if state["frames"] >= steps:
+                break
+    finally:
+        if not state.get("done"):
+            save_checkpoint()
+        pbar.close()
+        logf.close()
+        collector.shutdown()
+        for s, h in old_handlers.items():
+            signal.signal(s, h)
+    return result or {"frames": state["frames"], "done": False, "last_eval": state["evals"][-1] if state["evals"] else None}
+
+
+def _finish(task, net, state, ev, seed, out_dir, rets, save_file):
+    out_dir.mkdir(parents=True, exist_ok=True)
+    st = out_dir / f"{task.name}-medium.safetensors"
+    card = out_dir / f"{task.name}-medium.json"
+    tensors = {k: v.detach().contiguous().clone() for k, v in net.state_dict().items()}
+    tmp = st.with_name(st.name + ".tmp")
+    save_file(tensors, str(tmp), metadata={"task": task.name, "env_id": task.env_id})
+    os.replace(tmp, st)
+    det = evaluate_policy(BatchedPolicy(net, deterministic=True), task.env_id, len(rets), seed=10_000 + seed)
+    info = {
+        "task": task.name,
+        "env_id": task.env_id,
+        "algorithm": "SAC (torchrl.objectives.SACLoss, SoftUpdate tau=0.005, gamma=0.99, auto temperature)",
+        "actor": {"hidden": list(HIDDEN), "distribution": "TanhNormal", "scale_mapping": "biased_softplus_1.0"},
+        "train_env_steps": state["frames"],
+        "gradient_updates": state["updates"],
+        "train_wall_time_s": round(state["wall_s"], 1),
+        "seed": seed,
+        "medium_band": list(task.medium_band),
+        "eval": {
+            "episodes": int(len(rets)),
+            "policy": "stochastic (tanh(loc + scale * eps)), as used for dataset generation",
+            "return_mean": float(rets.mean()),
+            "return_std": float(rets.std()),
+            "normalized_score": float(task.normalized_score(rets.mean())),
+            "reset_seeds": f"{10_000 + seed}..{10_000 + seed + len(rets) - 1}",
+        },
+        "eval_deterministic": {"return_mean": float(det.mean()), "return_std": float(det.std())},
+        "eval_history": state["evals"],
+        "versions": _versions(),
+    }
+    _atomic_json(info, card)
+    tqdm.write(f"[train-policy] {task.name}: in band {task.medium_band} -> wrote {st} and {card}")
+    return info

@@ -1,0 +1,289 @@
+"""Ratio-subsampled offline data with the Decision-Transformer segment sampler.
+
+:class:`LaMoReplayBuffer` is the data entry point of the library::
+
+    from torchrl_lamo.datasets import LaMoReplayBuffer
+    rb = LaMoReplayBuffer("hopper-medium", ratio=0.1, seed=0, context_len=20, batch_size=64)
+    batch = rb.sample()   # TensorDict, batch_size=[64, 20]
+
+It is built from ``torchrl.data`` parts: the kept transitions live in a
+:class:`~torchrl.data.TensorStorage` (memory-mapped when the source is), segments
+are drawn by :class:`SegmentSampler` (a :class:`torchrl.data.replay_buffers.Sampler`)
+and a :class:`~torchrl.data.ReplayBuffer` ties them together.
+
+A sampled batch (``batch_size=[B, K]``) holds:
+
+* ``"observation"``  float32 [B, K, obs_dim], normalised with :attr:`obs_loc` / :attr:`obs_scale`;
+* ``"action"``       float32 [B, K, act_dim];
+* ``"return_to_go"`` float32 [B, K, 1], undiscounted return-to-go / ``return_scale``;
+* ``"timestep"``     int64   [B, K], step index in the episode, clamped to ``max_ep_len - 1``;
+* ``"mask"``         bool    [B, K], True on real steps, False on left padding (padding values are 0).
+"""
+from __future__ import annotations
+
+import os
+from typing import Any
+
+import torch
+from tensordict import TensorDict
+from torchrl.data import ReplayBuffer, TensorStorage
+from torchrl.data.replay_buffers.samplers import Sampler
+
+from ..tasks import Task
+from .loader import load_minari_tensordict
+from .resolve import ResolvedDataset, resolve_dataset
+
+__all__ = ["LaMoReplayBuffer", "SegmentSampler", "subsample_episodes"]
+
+SAMPLE_KEYS = ("observation", "action", "return_to_go", "timestep")
+
+
+def subsample_episodes(num_episodes: int, ratio: float, seed: int) -> torch.Tensor:
+    """Indices (sorted) of a seeded random fraction ``ratio`` of ``num_episodes``
+    whole trajectories: ``max(1, floor(ratio * num_episodes))`` of them."""
+    if not isinstance(ratio, (int, float)) or isinstance(ratio, bool) or not (0.0 < float(ratio) <= 1.0):
+        raise ValueError(f"ratio must be a number in (0, 1], got {ratio!r}")
+    if num_episodes < 1:
+        raise ValueError("the dataset holds no episodes")
+    n_keep = max(1, int(float(ratio) * num_episodes + 1e-9))
+    if n_keep >= num_episodes:
+        return torch.arange(num_episodes)
+    g = torch.Generator().manual_seed(int(seed))
+    return torch.randperm(num_episodes, generator=g)[:n_keep].sort().values
+
+
+class SegmentSampler(Sampler):
+    """Draws ``K``-step segments the way the LaMo/DT reference code does.
+
+    A trajectory is chosen with probability proportional to its length and a start
+    step ``s`` uniformly in it; the segment is steps ``s .. min(s + K, len) - 1``,
+    left-padded to ``K``. Both draws come from one uniform draw over all stored
+    transitions (its trajectory is length-weighted, its offset uniform within it),
+    fully vectorised. :meth:`sample` returns a ``[B, K]`` index (padding positions
+    point at the trajectory's first step) and ``info["mask"]``.
+
+    Args:
+        episode_starts: LongTensor [E], first storage index of each trajectory.
+        episode_lengths: LongTensor [E].
+        context_len: ``K``.
+        generator: the torch generator used for every draw.
+    """
+
+    requires_shared_state = False
+
+    def __init__(self, episode_starts: torch.Tensor, episode_lengths: torch.Tensor, context_len: int,
+                 generator: torch.Generator):
+        if context_len < 1:
+            raise ValueError(f"context_len must be >= 1, got {context_len}")
+        self.starts = episode_starts.long()
+        self.lengths = episode_lengths.long()
+        self.ends = torch.cumsum(self.lengths, 0)  # exclusive end in the concatenated order
+        self.offsets = self.ends - self.lengths
+        self.total = int(self.ends[-1])
+        self.K = int(context_len)
+        self.generator = generator
+        self._arange = torch.arange(self.K)
+
+    def sample(self, storage, batch_size: int):
+        u = torch.randint(self.total, (batch_size,), generator=self.generator)
+        traj = torch.searchsorted(self.ends, u, right=True)
+        si = u - self.offsets[traj]
+        tlen = torch.clamp(self.lengths[traj] - si, max=self.K)
+        pos = self._arange.unsqueeze(0) - (self.K - tlen).unsqueeze(1)  # [B, K], < 0 on padding
+        mask = pos >= 0
+        index = (self.starts[traj] + si).unsqueeze(1) + pos.clamp(min=0)
+        return index, {"mask": mask, "trajectory": traj, "start": si}
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"generator": self.generator.get_state()}
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        self.generator.set_state(state_dict["generator"])
+
+    def _empty(self):
+        pass
+
+    def dumps(self, path):
+        torch.save(self.state_dict(), os.path.join(path, "segment_sampler.pt"))
+
+    def loads(self, path):
+        self.load_state_dict(torch.load(os.path.join(path, "segment_sampler.pt")))
+
+
+class LaMoReplayBuffer:
+    """Offline MuJoCo data for LaMo: ratio subsampling + K-step segment sampling.
+
+    Args:
+        dataset: a dataset name (``"hopper-medium"``), a Minari id, a Minari dataset
+            directory, or a TensorDict in the :mod:`~torchrl_lamo.datasets.loader` layout.
+        ratio: fraction of whole trajectories kept, in (0, 1] (at least one is kept).
+        seed: seeds the trajectory subsampling and the sampler's generator.
+        context_len: ``K``, steps per segment.
+        batch_size: ``B``, segments per :meth:`sample`.
+        return_scale: return-to-go divisor (default: the task's, 1000 for MuJoCo).
+        max_ep_len: timesteps are clamped to ``max_ep_len - 1`` (default: the task's).
+        task: a :class:`~torchrl_lamo.tasks.Task` when it cannot be inferred.
+        allow_download: let name resolution try the Minari remote.
+
+    Attributes:
+        obs_loc, obs_scale: float32 [obs_dim] mean and std (+1e-6) of the kept observations.
+        kept_episode_ids: the Minari episode ids kept (sorted list of ints).
+        num_trajectories, num_transitions, obs_dim, act_dim.
+        episode_returns: float64 [num_trajectories] returns of the kept episodes.
+        return_mean, return_std, normalized_score (percent, D4RL reference).
+        replay_buffer: the underlying :class:`torchrl.data.ReplayBuffer`.
+        storage_data: the kept, preprocessed transitions (TensorDict [num_transitions]).
+    """
+
+    def __init__(
+        self,
+        dataset: str | os.PathLike | TensorDict,
+        ratio: float = 1.0,
+        seed: int = 0,
+        context_len: int = 20,
+        batch_size: int = 64,
+        return_scale: float | None = None,
+        max_ep_len: int | None = None,
+        task: Task | None = None,
+        allow_download: bool = True,
+    ):
+        if not isinstance(ratio, (int, float)) or isinstance(ratio, bool) or not (0.0 < float(ratio) <= 1.0):
+            raise ValueError(f"ratio must be a number in (0, 1], got {ratio!r}")
+        if batch_size < 1:
+            raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        if isinstance(dataset, TensorDict):
+            data, self.dataset_id, self.source = dataset, "<tensordict>", "tensordict"
+        else:
+            resolved: ResolvedDataset = resolve_dataset(dataset, allow_download=allow_download)
+            data = load_minari_tensordict(resolved)
+            self.dataset_id, self.source = resolved.dataset_id, resolved.source
+            task = task or resolved.task
+        self.task = task
+        if return_scale is None:
+            return_scale = task.return_scale if task is not None else 1000.0
+        if max_ep_len is None:
+            max_ep_len = task.max_ep_len if task is not None else 1000
+        self.return_scale = float(return_scale)
+        self.max_ep_len = int(max_ep_len)
+        self.ratio, self.seed, self.context_len, self.batch_size = float(ratio), int(seed), int(context_len), int(batch_size)
+
+        # episode boundaries (the loader stores episodes contiguously, step 0 first)
+        episode = data["episode"].as_tensor() if hasattr(data["episode"], "as_tensor") else data["episode"]
+        episode = torch.as_tensor(episode)
+        n = episode.shape[0]
+        change = torch.ones(n, dtype=torch.bool)
+        change[1:] = episode[1:] != episode[:-1]
+        all_starts = torch.nonzero(change).squeeze(1)
+        all_lengths = torch.diff(torch.cat([all_starts, torch.tensor([n])]))
+        all_ids = episode[all_starts]
+        keep = subsample_episodes(all_starts.numel(), ratio, seed)
+        starts, lengths = all_starts[keep], all_lengths[keep]
+        self.kept_episode_ids = [int(i) for i in all_ids[keep]]
+
+        # gather the kept transitions (vectorised)
+        ep_of = torch.repeat_interleave(torch.arange(keep.numel()), lengths)
+        new_starts = torch.cumsum(lengths, 0) - lengths
+        idx = starts[ep_of] + (torch.arange(ep_of.numel()) - new_starts[ep_of])
+        obs = torch.as_tensor(data["observation"][idx], dtype=torch.float32)
+        act = torch.as_tensor(data["action"][idx], dtype=torch.float32)
+        rew = torch.as_tensor(data["next", "reward"][idx]).reshape(-1).double()
+        step = torch.as_tensor(data["step"][idx]).long()
+
+        self.obs_loc = obs.double().mean(0).float()
+        self.obs_scale = (obs.double().std(0, unbiased=False) + 1e-6).float()
+        csum = torch.cumsum(rew, 0)
+        ep_total_end = csum[new_starts + lengths - 1]
+        rtg = ep_total_end[ep_of] - csum + rew  # sum of rewards from t to the episode end
+        self.episode_returns = (ep_total_end - torch.cat([torch.zeros(1, dtype=torch.float64), csum])[new_starts])
+        self.storage_data = TensorDict(
+            {
+                "observation": (obs - self.obs_loc) / self.obs_scale,
+                "action": act,
+                "return_to_go": (rtg / self.return_scale).float().unsqueeze(-1),
+                "timestep": step.clamp(max=self.max_ep_len - 1),
+            },
+            batch_size=[idx.numel()],
+        )
+        self.generator = torch.Generator().manual_seed(self.seed)
+        self.sampler = SegmentSampler(new_starts, lengths, self.context_len, self.generator)
+        self.replay_buffer = ReplayBuffer(
+            storage=TensorStorage(self.storage_data),
+            sampler=self.sampler,
+            batch_size=self.batch_size,
+            collate_fn=lambda x: x,
+        )
+        self.episode_lengths = lengths
+        self.obs_dim = int(obs.shape[-1])
+        self.act_dim = int(act.shape[-1])
+
+    # ------------------------------------------------------------------ sampling
+    def sample(self, batch_size: int | None = None) -> TensorDict:
+        """A ``[B, K]`` TensorDict of segments (keys in the module docstring)."""
+        data, info = self.replay_buffer.sample(batch_size or self.batch_size, return_info=True)
+        mask = info["mask"]
+        out = {}
+        for key in SAMPLE_KEYS:
+            v = data.get(key)
+            m = mask.view(mask.shape + (1,) * (v.ndim - 2))
+            out[key] = v * m if v.dtype != torch.bool else v & m
+        out["mask"] = mask
+        return TensorDict(out, batch_size=mask.shape)
+
+    def __iter__(self):
+        while True:
+            yield self.sample()
+
+    def state_dict(self) -> dict[str, Any]:
+        """The sampler's RNG state (restore it to resume a run reproducibly)."""
+        return {"generator": self.generator.get_state(), "seed": self.seed, "ratio": self.ratio}
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        self.generator.set_state(state_dict["generator"])
+
+    # ------------------------------------------------------------------ info
+    @property
+    def num_trajectories(self) -> int:
+        return len(self.kept_episode_ids)
+
+    @property
+    def num_transitions(self) -> int:
+        return int(self.storage_data.shape[0])
+
+    def __len__(self) -> int:
+        return self.num_transitions
+
+    @property
+    def return_mean(self) -> float:
+        return float(self.episode_returns.mean())
+
+    @property
+    def return_std(self) -> float:
+        return float(self.episode_returns.std(unbiased=False))
+
+    @property
+    def normalized_score(self) -> float | None:
+        """D4RL-normalised mean return (percent) of the kept episodes."""
+        return float(self.task.normalized_score(self.return_mean)) if self.task is not None else None
+
+    def info(self) -> dict:
+        """A JSON-ready summary for results files."""
+        return {
+            "dataset": self.dataset_id,
+            "source": self.source,
+            "task": self.task.name if self.task is not None else None,
+            "ratio": self.ratio,
+            "seed": self.seed,
+            "num_trajectories": self.num_trajectories,
+            "num_transitions": self.num_transitions,
+            "return_mean": self.return_mean,
+            "return_std": self.return_std,
+            "normalized_score": self.normalized_score,
+            "return_scale": self.return_scale,
+            "context_len": self.context_len,
+            "kept_episode_ids": self.kept_episode_ids,
+        }
+
+    def __repr__(self) -> str:
+        return (f"{type(self).__name__}(dataset={self.dataset_id!r}, ratio={self.ratio}, seed={self.seed}, "
+                f"trajectories={self.num_trajectories}, transitions={self.num_transitions}, "
+                f"K={self.context_len}, B={self.batch_size})")

@@ -1,0 +1,222 @@
+"""Generate a D4RL-style "medium" Minari dataset from a committed behaviour policy.
+
+``python -m torchrl_lamo.datasets generate hopper-medium [--transitions N] [--seed S] [--out DIR]``
+
+Many gymnasium environments are stepped together and the SAC actor acts on the
+whole batch of observations at once (one forward pass per step), sampling
+``tanh(loc + scale * eps)`` exactly as during SAC training, like D4RL's medium
+data. Whole episodes are collected until at least ``N`` transitions are stored
+(episodes that are still running when the budget is reached are dropped, so
+every episode ends with a real termination or the 1000-step time limit).
+
+The dataset is written with ``minari.create_dataset_from_buffers`` (HDF5,
+D4RL reference scores, eval env spec) into a temporary Minari root next to the
+destination and renamed into place at the end, so an interrupted run leaves
+nothing half-made; an existing dataset is never overwritten or deleted.
+Seeds and the policy card are stored in the dataset metadata.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+import time
+from contextlib import contextmanager
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..tasks import Task, get_task
+from .behavior import BatchedPolicy, load_policy, policy_path
+from .resolve import generated_dataset_id, minari_root
+
+__all__ = ["generate_dataset", "collect_episodes"]
+
+
+@contextmanager
+def _minari_path(path: Path):
+    old = os.environ.get("MINARI_DATASETS_PATH")
+    os.environ["MINARI_DATASETS_PATH"] = str(path)
+    try:
+        yield
+    finally:
+        if old is None:
+            os.environ.pop("MINARI_DATASETS_PATH", None)
+        else:
+            os.environ["MINARI_DATASETS_PATH"] = old
+
+
+def collect_episodes(
+    policy: BatchedPolicy,
+    env_id: str,
+    transitions: int,
+    seed: int = 0,
+    num_envs: int = 32,
+    progress: bool = True,
+):
+    """Roll out ``policy`` on ``num_envs`` envs stepped together until at least
+    ``transitions`` steps of completed episodes are collected.
+
+    Returns a list of :class:`minari.data_collector.EpisodeBuffer` (ids in order
+    of completion, each with its reset seed ``seed * 10**6 + k``).
+    """
+    import gymnasium as gym
+    from minari.data_collector import EpisodeBuffer
+    from tqdm.auto import tqdm
+
+    gen = torch.Generator().manual_seed(seed)
+    envs = [gym.make(env_id) for _ in range(num_envs)]
+    next_seed = [seed * 10**6]
+    cur = [None] * num_envs
+
+    def reset(i):
+        s = next_seed[0]
+        next_seed[0] += 1
+        o, _ = envs[i].reset(seed=s)
+        cur[i] = {"seed": s, "obs": [o], "act": [], "rew": [], "term": [], "trunc": []}
+        return o
+
+    obs = np.stack([reset(i) for i in range(num_envs)])
+    done_eps, total = [], 0
+    bar = tqdm(total=transitions, desc=f"generate {env_id}", unit="step", disable=not progress, smoothing=0.05)
+    while total < transitions:
+        act = policy.act(obs, gen)
+        for i in range(num_envs):
+            o, r, term, trunc, _ = envs[i].step(act[i])
+            c = cur[i]
+            c["act"].append(act[i])
+            c["rew"].append(float(r))
+            c["term"].append(bool(term))
+            c["trunc"].append(bool(trunc))
+            c["obs"].append(o)
+            if term or trunc:
+                T = len(c["rew"])
+                done_eps.append(
+                    EpisodeBuffer(
+                        id=len(done_eps),
+                        seed=c["seed"],
+                        observations=np.stack(c["obs"]).astype(np.float64),
+                        actions=np.stack(c["act"]).astype(np.float32),
+                        rewards=list(c["rew"]),
+                        terminations=list(c["term"]),
+                        truncations=list(c["trunc"]),
+                        infos={},
+                    )
+                )
+                total += T
+                bar.update(min(T, max(0, transitions - (total - T))))
+                if total >= transitions:
+                    break
+                o = reset(i)
+            obs[i] = o
+    bar.close()
+    for e in envs:
+        e.close()
+    return done_eps
+
+
+def generate_dataset(
+    name: str = "hopper-medium",
+    transitions: int = 1_000_000,
+    seed: int = 0,
+    out: str | os.PathLike | None = None,
+    policy_file: str | os.PathLike | None = None,
+    num_envs: int = 32,
+    dataset_id: str | None = None,
+    progress: bool = True,
+) -> Path:
+    """Generate the dataset ``name`` and return its Minari dataset directory.
+
+    Args:
+        name: ``"hopper-medium"``, ``"halfcheetah-medium"`` or ``"walker2d-medium"``.
+        transitions: minimum number of transitions (whole episodes are kept).
+        seed: seed of the episode resets and of the action noise.
+        out: Minari datasets root to write into (default ``$MINARI_DATASETS_PATH``
+            or ``~/.minari/datasets``).
+        policy_file: a policy checkpoint instead of the committed one.
+        dataset_id: Minari id (default ``torchrl_lamo/<task>/medium-v0``).
+
+    Raises:
+        FileExistsError: the dataset already exists (it is left untouched).
+    """
+    import minari
+
+    task: Task = get_task(name)
+    if transitions < 1:
+        raise ValueError(f"transitions must be >= 1, got {transitions}")
+    root = Path(out) if out is not None else minari_root()
+    dataset_id = dataset_id or generated_dataset_id(task)
+    final = root / dataset_id
+    if final.exists():
+        raise FileExistsError(
+            f"{final} already exists; it was left untouched. Use it as is, pass --out DIR to write "
+            "elsewhere, or remove that folder yourself to regenerate it."
+        )
+    policy = load_policy(task, policy_file)
+    st_path, card_path = policy_path(task)
+    card = json.loads(Path(card_path).read_text()) if policy_file is None and Path(card_path).exists() else {}
+    t0 = time.time()
+    episodes = collect_episodes(policy, task.env_id, transitions, seed=seed, num_envs=num_envs, progress=progress)
+    collect_s = time.time() - t0
+    root.mkdir(parents=True, exist_ok=True)
+    tmp_root = Path(tempfile.mkdtemp(prefix=".tmp-torchrl_lamo-", dir=root))
+    try:
+        with _minari_path(tmp_root):
+            import warnings
+
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", UserWarning)
+                ds = minari.create_dataset_from_buffers(
+                    dataset_id=dataset_id,
+                    buffer=episodes,
+                    env=task.env_id,
+                    eval_env=task.env_id,
+                    algorithm_name="SAC (TorchRL SACLoss), stopped at D4RL-medium level",
+                    author="torchrl-lamo",
+                    author_email="n/a",
+                    code_permalink="torchrl_lamo/datasets/generate.py",
+                    ref_min_score=task.ref_min_score,
+                    ref_max_score=task.ref_max_score,
+                    description=(
+                        f"D4RL-style {task.name}-medium data on {task.env_id}: stochastic rollouts of a SAC "
+                        f"policy trained with TorchRL and stopped in the return band {task.medium_band}."
+                    ),
+                )
+            returns = np.array([sum(e.rewards) for e in episodes])
+            ds.storage.update_metadata(
+                {
+                    "torchrl_lamo": json.dumps(
+                        {
+                            "task": task.name,
+                            "seed": seed,
+                            "reset_seeds": f"{seed * 10**6}..",
+                            "action_noise_seed": seed,
+                            "num_envs": num_envs,
+                            "requested_transitions": transitions,
+                            "policy_file": str(policy_file or st_path.name),
+                            "policy_card": card,
+                            "return_mean": float(returns.mean()),
+                            "return_std": float(returns.std()),
+                            "normalized_score": float(task.normalized_score(returns.mean())),
+                            "collect_wall_s": round(collect_s, 1),
+                        }
+                    )
+                }
+            )
+            del ds
+        # move into place: namespace metadata first, then one rename of the dataset folder
+        ns = "/".join(dataset_id.split("/")[:-1])
+        with _minari_path(root):
+            from minari.namespace import create_namespace, list_local_namespaces
+
+            if ns and ns not in list_local_namespaces():
+                create_namespace(ns)
+        if final.exists():
+            raise FileExistsError(f"{final} appeared while generating; left untouched (new data in {tmp_root})")
+        final.parent.mkdir(parents=True, exist_ok=True)
+        os.replace(tmp_root / dataset_id, final)
+    finally:
+        shutil.rmtree(tmp_root, ignore_errors=True)
+    return final

@@ -1,0 +1,120 @@
+"""Task registry for the MuJoCo tasks of the LaMo paper.
+
+Each task is a frozen :class:`Task` dataclass with its gymnasium id, the D4RL
+reference returns used for normalised scores, the return-to-go scale, the
+maximum episode length and the paper's evaluation target returns.
+
+>>> from torchrl_lamo.tasks import get_task
+>>> task = get_task("hopper-medium")  # dataset names map to their task
+>>> task.env_id, round(task.normalized_score(1500.0), 1)
+('Hopper-v5', 46.7)
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+__all__ = ["Task", "TASKS", "get_task", "known_tasks", "known_datasets", "task_for_dataset"]
+
+
+@dataclass(frozen=True)
+class Task:
+    """Static description of one offline-RL task.
+
+    Attributes:
+        name: short task name (``"hopper"``).
+        env_id: gymnasium environment id (``"Hopper-v5"``).
+        ref_min_score: D4RL "random" reference return.
+        ref_max_score: D4RL "expert" reference return.
+        return_scale: divisor applied to returns-to-go (1000 for MuJoCo).
+        max_ep_len: maximum episode length (time limit).
+        target_returns: the paper's evaluation target returns (raw, unscaled).
+        medium_band: return band of a D4RL-"medium" behaviour policy (low, high).
+    """
+
+    name: str
+    env_id: str
+    ref_min_score: float
+    ref_max_score: float
+    return_scale: float = 1000.0
+    max_ep_len: int = 1000
+    target_returns: tuple[float, ...] = ()
+    medium_band: tuple[float, float] = (0.0, 0.0)
+
+    def normalized_score(self, ret):
+        """D4RL normalised score in percent: ``100 * (R - random) / (expert - random)``.
+
+        Works on Python floats, numpy arrays and torch tensors alike.
+        """
+        return 100.0 * (ret - self.ref_min_score) / (self.ref_max_score - self.ref_min_score)
+
+    @property
+    def dataset_names(self) -> tuple[str, ...]:
+        return (f"{self.name}-medium",)
+
+    @property
+    def minari_remote_id(self) -> str:
+        """Id of the Minari remote "medium" dataset (``mujoco/hopper/medium-v0``)."""
+        return f"mujoco/{self.name}/medium-v0"
+
+
+TASKS: dict[str, Task] = {
+    "hopper": Task(
+        name="hopper",
+        env_id="Hopper-v5",
+        ref_min_score=-20.272305,
+        ref_max_score=3234.3,
+        target_returns=(3600.0, 2600.0, 2200.0, 1800.0),
+        medium_band=(1400.0, 1600.0),
+    ),
+    "halfcheetah": Task(
+        name="halfcheetah",
+        env_id="HalfCheetah-v5",
+        ref_min_score=-280.178953,
+        ref_max_score=12135.0,
+        target_returns=(12000.0, 8000.0, 6000.0, 4500.0),
+        medium_band=(4500.0, 5000.0),
+    ),
+    "walker2d": Task(
+        name="walker2d",
+        env_id="Walker2d-v5",
+        ref_min_score=1.629008,
+        ref_max_score=4592.3,
+        target_returns=(5000.0, 4000.0, 3000.0, 2500.0),
+        medium_band=(3000.0, 3500.0),
+    ),
+}
+
+
+def known_tasks() -> list[str]:
+    return sorted(TASKS)
+
+
+def known_datasets() -> list[str]:
+    return sorted(n for t in TASKS.values() for n in t.dataset_names)
+
+
+def get_task(name: str) -> Task:
+    """Return the :class:`Task` for a task name, a dataset name or a gymnasium id.
+
+    Accepts ``"hopper"``, ``"hopper-medium"``, ``"Hopper-v5"`` (case-insensitive).
+
+    Raises:
+        ValueError: for an unknown name; the message lists the known names.
+    """
+    if not isinstance(name, str):
+        raise ValueError(f"task name must be a string, got {type(name).__name__}")
+    key = name.strip().lower()
+    if key in TASKS:
+        return TASKS[key]
+    for task in TASKS.values():
+        if key in task.dataset_names or key == task.env_id.lower():
+            return task
+    raise ValueError(
+        f"unknown task or dataset {name!r}; known tasks: {', '.join(known_tasks())}; "
+        f"known datasets: {', '.join(known_datasets())}"
+    )
+
+
+def task_for_dataset(name: str) -> Task:
+    """Return the task of a dataset name such as ``"walker2d-medium"``."""
+    return get_task(name)
