@@ -1,0 +1,285 @@
+"""Batched evaluation of a return-conditioned policy on TorchRL environments.
+
+One evaluation round runs *every* episode of *every* target return at once: a
+single :class:`~torchrl.envs.SerialEnv` holds ``len(targets) * episodes`` gymnasium
+environments, the :class:`~torchrl_lamo.LaMoInferenceWrapper` keeps the rolling
+K-step context of each of them and gets a per-env target return, and each env step
+is one actor call on the whole batch. (The reference code runs the episodes one at
+a time at batch 1.)
+
+Seeding: sub-env ``i`` is wrapped so that its resets use a fixed seed, i.e. its
+episode starts from ``gymnasium_env.reset(seed=seeds[i])``. The episodes of the
+different targets share the same seeds (a paired comparison), and the seeds of
+round ``r`` are ``episode_seeds(seed, r, episodes)``; every result records them.
+
+Returns: the return-to-go fed to the actor is ``(target - reward so far) / scale``
+(done by the wrapper from TorchRL's ``RewardSum``); an episode's return is the
+``episode_reward`` at its first ``done`` (finished envs stay frozen until all are
+done, ``break_when_all_done=True``). Scores are D4RL-normalised, in percent.
+
+>>> ev = Evaluator("hopper", targets=[3600, 1800], episodes=10, context_len=20,
+...                obs_loc=buffer.obs_loc, obs_scale=buffer.obs_scale)    # doctest: +SKIP
+>>> results = ev.evaluate(actor, round_index=0)                          # doctest: +SKIP
+>>> results[0]["normalized_score"]                                       # doctest: +SKIP
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import time
+from collections.abc import Sequence
+from functools import partial
+
+import gymnasium as gym
+import numpy as np
+import torch
+from torchrl.envs import DoubleToFloat, GymWrapper, SerialEnv, TransformedEnv
+
+from .inference import LaMoInferenceWrapper
+from .tasks import Task, get_task
+
+__all__ = ["Evaluator", "SeededReset", "episode_seeds", "make_eval_env", "parse_targets"]
+
+
+class SeededReset(gym.Wrapper):
+    """A gymnasium wrapper whose every ``reset()`` without an explicit seed uses
+    ``seed_table[index]`` (a list shared with the evaluator, read at reset time).
+
+    It pins the start state of the (single) episode an evaluation sub-env runs, whatever
+    resets TorchRL issues, so the episode is reproducible by ``env.reset(seed=seed)``;
+    the evaluator changes the table between rounds without rebuilding the envs.
+    """
+
+    def __init__(self, env: gym.Env, seed_table: list, index: int):
+        super().__init__(env)
+        self.seed_table = seed_table
+        self.index = int(index)
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        if seed is None:
+            seed = int(self.seed_table[self.index])
+        return self.env.reset(seed=seed, options=options)
+
+
+def episode_seeds(seed: int, round_index: int, episodes: int) -> list[int]:
+    """Seeds of the ``episodes`` evaluation episodes of round ``round_index``.
+
+    Disjoint across rounds and across training seeds (up to 10^6 episodes per seed).
+    """
+    base = 1_000_000 * (int(seed) + 1) + int(round_index) * int(episodes)
+    return [base + j for j in range(int(episodes))]
+
+
+def parse_targets(text: str | Sequence[float] | None, task: Task) -> list[float]:
+    """Parse ``--targets`` (``"3600,1800"``; ``None``/``""``/``"paper"``: the paper's targets)."""
+    if text is None or (isinstance(text, str) and text.strip().lower() in ("", "paper")):
+        if not task.target_returns:
+            raise ValueError(f"Task {task.name!r} has no paper target returns; pass --targets, e.g. '3600,1800'.")
+        return [float(t) for t in task.target_returns]
+    if isinstance(text, str):
+        parts = [p.strip() for p in text.split(",")]
+        try:
+            values = [float(p) for p in parts]
+        except ValueError as err:
+            raise ValueError(
+                f"Malformed --targets {text!r}: expected comma-separated numbers (raw returns), e.g. '3600,1800'."
+            ) from err
+    else:
+        values = [float(v) for v in text]
+    if not values or any(not math.isfinite(v) for v in values):
+        raise ValueError(f"Malformed --targets {text!r}: expected finite numbers, e.g. '3600,1800'.")
+    if len(set(values)) != len(values):
+        raise ValueError(f"--targets {text!r} has duplicates.")
+    return values
+
+
+def _make_sub_env(env_id: str, seed_table: list, index: int) -> TransformedEnv:
+    # DoubleToFloat inside each sub-env: SerialEnv's partial steps (some envs done)
+    # write the sub-env outputs into float32 buffers.
+    return TransformedEnv(GymWrapper(SeededReset(gym.make(env_id), seed_table, index)), DoubleToFloat())
+
+
+def make_eval_env(
+    env_id: str,
+    seed_table: list,
+    policy: LaMoInferenceWrapper,
+    *,
+    obs_loc: torch.Tensor | None,
+    obs_scale: torch.Tensor | None,
+    max_steps: int | None = None,
+    device: str | torch.device = "cpu",
+) -> TransformedEnv:
+    """``SerialEnv`` of one gymnasium env per entry of ``seed_table`` (env ``i`` resets
+    with ``seed_table[i]``, read at reset time), with the policy's transforms."""
+    fns = [partial(_make_sub_env, env_id, seed_table, i) for i in range(len(seed_table))]
+    base = SerialEnv(len(fns), fns, device=device)
+    return TransformedEnv(
+        base, policy.env_transforms(obs_loc=obs_loc, obs_scale=obs_scale, max_steps=max_steps, double_to_float=False)
+    )
+
+
+class Evaluator:
+    """Evaluate a return-conditioned actor on all target returns at once.
+
+    Args:
+        task: a :class:`~torchrl_lamo.tasks.Task` or its name (``"hopper"``).
+        targets: raw target returns (the paper's when ``None``).
+        episodes: episodes per target return.
+        context_len: ``K`` of the rolling context.
+        obs_loc, obs_scale: the training data's observation mean and std.
+        return_scale: return-to-go scale (the task's by default).
+        max_episode_steps: cap on the episode length (the task's ``max_ep_len`` by default).
+        seed: base seed of the evaluation episodes (see :func:`episode_seeds`).
+        device: device the actor lives on (the env batch is moved there).
+        autocast_dtype: e.g. ``torch.bfloat16`` for CUDA autocast during the actor calls.
+
+    ``evaluate(actor)`` accepts a :class:`~torchrl_lamo.LaMoActor` or any module with a
+    ``config`` holding ``obs_dim``/``act_dim`` and a ``predict(rtg, obs, act, t, mask)``
+    returning ``[B, K, act_dim]`` (the baselines use small adapters of this shape).
+    """
+
+    def __init__(
+        self,
+        task: Task | str,
+        *,
+        targets: Sequence[float] | None = None,
+        episodes: int = 20,
+        context_len: int = 20,
+        obs_loc: torch.Tensor | None = None,
+        obs_scale: torch.Tensor | None = None,
+        return_scale: float | None = None,
+        max_episode_steps: int | None = None,
+        seed: int = 0,
+        device: str | torch.device = "cpu",
+        autocast_dtype: torch.dtype | None = None,
+    ):
+        self.task = get_task(task) if isinstance(task, str) else task
+        self.targets = parse_targets(targets, self.task)
+        if int(episodes) < 1:
+            raise ValueError(f"episodes must be >= 1, got {episodes}.")
+        self.episodes = int(episodes)
+        self.context_len = int(context_len)
+        self.obs_loc = obs_loc
+        self.obs_scale = obs_scale
+        self.return_scale = float(return_scale if return_scale is not None else self.task.return_scale)
+        self.max_episode_steps = int(max_episode_steps or self.task.max_ep_len)
+        if self.max_episode_steps < 1:
+            raise ValueError(f"max_episode_steps must be >= 1, got {max_episode_steps}.")
+        self.seed = int(seed)
+        self.device = torch.device(device)
+        self.autocast_dtype = autocast_dtype
+        self._seed_table: list[int] = [0] * self.n_envs
+        self._env = self._policy = self._dims = None
+        space = gym.make(self.task.env_id).action_space
+        self.action_low = torch.as_tensor(space.low, dtype=torch.float32)
+        self.action_high = torch.as_tensor(space.high, dtype=torch.float32)
+
+    @property
+    def n_envs(self) -> int:
+        return len(self.targets) * self.episodes
+
+    def evaluate(self, actor, round_index: int = 0, seeds: Sequence[int] | None = None) -> list[dict]:
+        """Run one round; returns one dict per target return::
+
+            {target_return, mean_return, std_return, normalized_score, normalized_std,
+             mean_length, episodes: [{seed, return, length, normalized_score}], wall_time_s}
+        """
+        seeds = list(seeds) if seeds is not None else episode_seeds(self.seed, round_index, self.episodes)
+        if len(seeds) != self.episodes:
+            raise ValueError(f"Expected {self.episodes} seeds, got {len(seeds)}.")
+        # Target-major layout: env i runs target i // episodes with seed seeds[i % episodes].
+        self._seed_table[:] = [int(s) for s in seeds] * len(self.targets)
+        policy, env = self._policy_and_env(actor)
+        was_training = actor.training
+        actor.eval()
+        start = time.perf_counter()
+        autocast = (
+            torch.autocast(self.device.type, dtype=self.autocast_dtype)
+            if self.autocast_dtype is not None
+            else contextlib.nullcontext()
+        )
+        try:
+            with torch.no_grad(), autocast:
+                td = env.rollout(
+                    self.max_episode_steps,
+                    policy,
+                    break_when_any_done=False,
+                    break_when_all_done=True,
+                    auto_cast_to_device=True,
+                )
+        finally:
+            policy.actor = None  # do not keep the caller's actor alive
+            actor.train(was_training)
+        wall = time.perf_counter() - start
+        returns, lengths = episode_stats(td)
+        return self._summarise(returns, lengths, seeds, wall, env_steps=int(lengths.sum()))
+
+    def _policy_and_env(self, actor):
+        cfg = actor.config
+        dims = (int(cfg.obs_dim), int(cfg.act_dim))
+        if self._env is None or self._dims != dims:
+            self.close()
+            target = torch.tensor(self.targets, dtype=torch.float32).repeat_interleave(self.episodes)
+            self._policy = LaMoInferenceWrapper(
+                actor,
+                context_len=self.context_len,
+                target_return=target.to(self.device),
+                return_scale=self.return_scale,
+                action_low=self.action_low,
+                action_high=self.action_high,
+            )
+            self._env = make_eval_env(
+                self.task.env_id,
+                self._seed_table,
+                self._policy,
+                obs_loc=self.obs_loc,
+                obs_scale=self.obs_scale,
+                max_steps=self.max_episode_steps,
+                device=self.device,
+            )
+            self._dims = dims
+        self._policy.actor = actor
+        return self._policy, self._env
+
+    def close(self) -> None:
+        """Close the cached evaluation envs."""
+        if self._env is not None:
+            self._env.close()
+        self._env = self._policy = self._dims = None
+
+    def _summarise(self, returns: np.ndarray, lengths: np.ndarray, seeds, wall: float, env_steps: int) -> list[dict]:
+        out = []
+        for i, tgt in enumerate(self.targets):
+            sl = slice(i * self.episodes, (i + 1) * self.episodes)
+            r, ln = returns[sl], lengths[sl]
+            norm = self.task.normalized_score(r)
+            out.append(
+                {
+                    "target_return": float(tgt),
+                    "mean_return": float(r.mean()),
+                    "std_return": float(r.std()),
+                    "normalized_score": float(norm.mean()),
+                    "normalized_std": float(norm.std()),
+                    "mean_length": float(ln.mean()),
+                    "episodes": [
+                        {"seed": int(s), "return": float(x), "length": int(n), "normalized_score": float(z)}
+                        for s, x, n, z in zip(seeds, r, ln, norm)
+                    ],
+                    "wall_time_s": wall,
+                    "env_steps_per_s": env_steps / max(wall, 1e-9),
+                }
+            )
+        return out
+
+
+def episode_stats(td) -> tuple[np.ndarray, np.ndarray]:
+    """Per-env episode return and length from a ``break_when_all_done`` rollout ``[N, T]``."""
+    done = td.get(("next", "done")).reshape(td.shape[0], td.shape[1])
+    if not bool(done.any(-1).all()):
+        raise RuntimeError("Some evaluation episodes did not finish; raise the rollout length.")
+    first = done.float().argmax(-1)
+    ep_reward = td.get(("next", "episode_reward")).reshape(td.shape[0], td.shape[1])
+    idx = torch.arange(td.shape[0])
+    returns = ep_reward[idx, first].double().cpu().numpy()
+    return returns, (first + 1).cpu().numpy()
