@@ -1,0 +1,215 @@
+"""Loader, resolution, subsampling and generation tests on tiny real Minari datasets."""
+import json
+
+import minari
+import numpy as np
+import pytest
+import torch
+from _tiny_minari import DATASET_ID, rollout_episodes, write_dataset
+
+from torchrl_lamo.datasets import (
+    DatasetCorruptError,
+    DatasetNotFoundError,
+    LaMoReplayBuffer,
+    generate_dataset,
+    load_minari_tensordict,
+    resolve_dataset,
+    subsample_episodes,
+)
+from torchrl_lamo.datasets.behavior import make_actor_net
+
+
+@pytest.fixture
+def roots(tmp_path, monkeypatch):
+    root = tmp_path / "minari"
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(root))
+    monkeypatch.setenv("TORCHRL_LAMO_CACHE", str(tmp_path / "cache"))
+    return root
+
+
+@pytest.fixture
+def tiny(roots):
+    eps = rollout_episodes()
+    path = write_dataset(roots, eps)
+    return path, eps
+
+
+def test_round_trip_every_field(tiny):
+    path, _ = tiny
+    td = load_minari_tensordict("hopper-medium", allow_download=False)
+    ref = minari.load_dataset(DATASET_ID)
+    assert td.shape[0] == ref.total_steps
+    row = 0
+    for ep in ref.iterate_episodes():
+        T = len(ep.rewards)
+        sl = slice(row, row + T)
+        np.testing.assert_array_equal(td["observation"][sl].numpy(), ep.observations[:-1].astype(np.float32))
+        np.testing.assert_array_equal(td["next", "observation"][sl].numpy(), ep.observations[1:].astype(np.float32))
+        np.testing.assert_array_equal(td["action"][sl].numpy(), ep.actions.astype(np.float32))
+        np.testing.assert_array_equal(td["next", "reward"][sl, 0].numpy(), ep.rewards.astype(np.float32))
+        np.testing.assert_array_equal(td["next", "terminated"][sl, 0].numpy(), ep.terminations)
+        np.testing.assert_array_equal(td["next", "truncated"][sl, 0].numpy(), ep.truncations)
+        np.testing.assert_array_equal(td["next", "done"][sl, 0].numpy(), ep.terminations | ep.truncations)
+        assert (td["episode"][sl] == ep.id).all()
+        np.testing.assert_array_equal(td["step"][sl].numpy(), np.arange(T))
+        assert not td["done"][sl].any() and not td["terminated"][sl].any() and not td["truncated"][sl].any()
+        row += T
+    assert row == td.shape[0]
+    for k in ("observation", "action", ("next", "observation"), ("next", "reward")):
+        assert td[k].dtype == torch.float32
+    assert type(td["observation"]).__name__ == "MemoryMappedTensor"
+
+
+def test_episode_end_alignment(tiny):
+    _, eps = tiny
+    td = load_minari_tensordict("hopper-medium", allow_download=False)
+    kinds = set()
+    row = 0
+    for ep in eps:
+        T = len(ep.rewards)
+        last = row + T - 1
+        assert bool(td["next", "done"][last])
+        assert not td["next", "done"][row:last].any()  # no early episode end
+        np.testing.assert_allclose(td["next", "observation"][last].numpy(), ep.observations[-1].astype(np.float32))
+        np.testing.assert_allclose(td["observation"][row].numpy(), ep.observations[0].astype(np.float32))  # no shift
+        kinds.add("truncated" if ep.truncations[-1] else "terminated")
+        assert bool(td["next", "truncated"][last]) == ep.truncations[-1]
+        assert bool(td["next", "terminated"][last]) == ep.terminations[-1]
+        row += T
+    assert kinds == {"truncated", "terminated"}  # both kinds of ending are covered
+
+
+def test_cache_is_reused_and_atomic(tiny, tmp_path):
+    a = load_minari_tensordict("hopper-medium", allow_download=False)
+    b = load_minari_tensordict("hopper-medium", allow_download=False)
+    assert (a["observation"] == b["observation"]).all()
+    cache = tmp_path / "cache" / "minari"
+    leftovers = [p for p in cache.rglob("*") if p.name.startswith(".tmp-")]
+    assert not leftovers and len(list(cache.rglob("complete.json"))) == 1
+
+
+def test_subsampling_determinism_and_stats(tiny):
+    _, eps = tiny
+    r1 = LaMoReplayBuffer("hopper-medium", ratio=0.5, seed=3, allow_download=False)
+    r2 = LaMoReplayBuffer("hopper-medium", ratio=0.5, seed=3, allow_download=False)
+    assert r1.kept_episode_ids == r2.kept_episode_ids and r1.num_trajectories == 4
+    others = {tuple(LaMoReplayBuffer("hopper-medium", ratio=0.5, seed=s, allow_download=False).kept_episode_ids)
+              for s in range(6)}
+    assert len(others) > 1  # the seed matters
+    kept = [eps[i] for i in r1.kept_episode_ids]
+    obs = np.concatenate([e.observations[:-1] for e in kept]).astype(np.float32)
+    np.testing.assert_allclose(r1.obs_loc.numpy(), obs.mean(0), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(r1.obs_scale.numpy(), obs.std(0) + 1e-6, rtol=1e-4, atol=1e-6)
+    assert r1.num_transitions == sum(len(e.rewards) for e in kept)
+    rets = np.array([sum(e.rewards) for e in kept])
+    assert r1.return_mean == pytest.approx(rets.mean())
+    assert r1.normalized_score == pytest.approx(100 * (rets.mean() + 20.272305) / (3234.3 + 20.272305))
+    # return-to-go at each episode start is the episode return / scale
+    sd = r1.storage_data
+    starts = torch.nonzero(sd["timestep"] == 0).squeeze(1)
+    np.testing.assert_allclose(sd["return_to_go"][starts, 0].numpy(), rets / 1000.0, rtol=1e-5)
+    assert LaMoReplayBuffer("hopper-medium", ratio=0.001, seed=0, allow_download=False).num_trajectories == 1
+    assert LaMoReplayBuffer("hopper-medium", ratio=1, seed=0, allow_download=False).kept_episode_ids == list(range(8))
+
+
+@pytest.mark.parametrize("ratio", [0, -0.1, 1.5, "0.5", True, float("nan")])
+def test_ratio_out_of_range(ratio):
+    with pytest.raises(ValueError, match=r"ratio must be a number in \(0, 1\]"):
+        subsample_episodes(10, ratio, 0)
+    with pytest.raises(ValueError, match="ratio"):
+        LaMoReplayBuffer("hopper-medium", ratio=ratio, allow_download=False)
+
+
+def test_unknown_and_missing_names(roots):
+    with pytest.raises(ValueError, match="known datasets: halfcheetah-medium, hopper-medium, walker2d-medium"):
+        resolve_dataset("ant-medium", allow_download=False)
+    with pytest.raises(DatasetNotFoundError, match="python -m torchrl_lamo.datasets generate walker2d-medium"):
+        LaMoReplayBuffer("walker2d-medium", allow_download=False)
+
+
+def test_corrupt_files_clear_error_nothing_deleted(tiny, tmp_path):
+    path, _ = tiny
+    h5 = path / "data" / "main_data.hdf5"
+    h5.write_bytes(b"this is not an HDF5 file")
+    before = sorted(p.name for p in (path / "data").iterdir())
+    with pytest.raises(DatasetCorruptError, match="could not"):
+        load_minari_tensordict("hopper-medium", allow_download=False)
+    assert sorted(p.name for p in (path / "data").iterdir()) == before and h5.read_bytes().startswith(b"this is")
+    (path / "data" / "metadata.json").unlink()
+    with pytest.raises((DatasetCorruptError, DatasetNotFoundError)):
+        load_minari_tensordict(path, allow_download=False)
+    assert h5.exists()
+    not_minari = tmp_path / "plain"
+    not_minari.mkdir()
+    with pytest.raises(DatasetNotFoundError, match="not a Minari dataset"):
+        resolve_dataset(not_minari)
+
+
+@pytest.fixture
+def random_policy(tmp_path):
+    from safetensors.torch import save_file
+
+    torch.manual_seed(0)
+    net = make_actor_net(11, 3)
+    p = tmp_path / "policy.safetensors"
+    save_file({k: v.contiguous() for k, v in net.state_dict().items()}, str(p))
+    return p
+
+
+def test_generate_writes_minari_dataset(roots, random_policy):
+    path = generate_dataset("hopper-medium", transitions=150, seed=7, policy_file=random_policy, num_envs=4,
+                            progress=False)
+    assert path == roots / DATASET_ID
+    ds = minari.load_dataset(DATASET_ID)
+    assert ds.total_steps >= 150
+    assert ds.storage.metadata["ref_min_score"] == pytest.approx(-20.272305)
+    assert ds.storage.metadata["ref_max_score"] == pytest.approx(3234.3)
+    assert json.loads(ds.storage.metadata["eval_env_spec"])["id"] == "Hopper-v5"
+    assert ds.recover_environment(eval_env=True).spec.id == "Hopper-v5"
+    meta = json.loads(ds.storage.metadata["torchrl_lamo"])
+    assert meta["seed"] == 7 and meta["requested_transitions"] == 150
+    assert not [p for p in roots.iterdir() if p.name.startswith(".tmp")]
+    rb = LaMoReplayBuffer("hopper-medium", allow_download=False)
+    assert rb.num_transitions == ds.total_steps
+    # same seed, same data
+    path2 = generate_dataset("hopper-medium", transitions=150, seed=7, policy_file=random_policy, num_envs=4,
+                             progress=False, out=roots.parent / "other")
+    a = load_minari_tensordict(path, cache=False)
+    b = load_minari_tensordict(path2, cache=False)
+    assert (a["observation"] == b["observation"]).all() and (a["action"] == b["action"]).all()
+    # never overwrites an existing dataset
+    stamp = (path / "data" / "main_data.hdf5").stat().st_mtime_ns
+    with pytest.raises(FileExistsError, match="left untouched"):
+        generate_dataset("hopper-medium", transitions=50, policy_file=random_policy, progress=False)
+    assert (path / "data" / "main_data.hdf5").stat().st_mtime_ns == stamp
+
+
+def test_interrupted_generation_leaves_nothing(roots, random_policy, monkeypatch):
+    real = minari.create_dataset_from_buffers
+
+    def write_then_interrupt(*args, **kwargs):
+        real(*args, **kwargs)  # the HDF5 file is fully written in the temporary root ...
+        raise KeyboardInterrupt  # ... and the run is stopped before the rename
+
+    monkeypatch.setattr(minari, "create_dataset_from_buffers", write_then_interrupt)
+    with pytest.raises(KeyboardInterrupt):
+        generate_dataset("hopper-medium", transitions=50, policy_file=random_policy, num_envs=2, progress=False)
+    assert not (roots / DATASET_ID).exists()
+    assert not [p for p in roots.iterdir() if p.name.startswith(".tmp")]
+
+
+def test_committed_policies_load():
+    from torchrl_lamo.datasets.behavior import load_policy, policy_path
+    from torchrl_lamo.tasks import TASKS
+
+    found = 0
+    for name in TASKS:
+        st, card = policy_path(name)
+        if st.exists():
+            found += 1
+            pol = load_policy(name)
+            a = pol.act(np.zeros((5, pol.net[0][0].in_features)))
+            assert a.shape[0] == 5 and np.abs(a).max() <= 1
+            assert card.exists()
+    if not found:
+        pytest.skip("no committed behaviour policy yet")
