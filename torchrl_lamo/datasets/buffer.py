@@ -33,7 +33,7 @@ from ..tasks import Task
 from .loader import load_minari_tensordict
 from .resolve import ResolvedDataset, resolve_dataset
 
-__all__ = ["LaMoReplayBuffer", "SegmentSampler", "subsample_episodes"]
+__all__ = ["LaMoReplayBuffer", "SegmentSampler", "SegmentStorage", "subsample_episodes"]
 
 SAMPLE_KEYS = ("observation", "action", "return_to_go", "timestep")
 
@@ -108,6 +108,25 @@ class SegmentSampler(Sampler):
 
     def loads(self, path):
         self.load_state_dict(torch.load(os.path.join(path, "segment_sampler.pt")))
+
+
+class SegmentStorage(TensorStorage):
+    """A :class:`~torchrl.data.TensorStorage` whose ``get`` gathers with ``index_select``.
+
+    Advanced indexing of a large ``[N, d]`` tensor by a ``[B, K]`` index is slow on a
+    multi-threaded CPU build when cores are busy (measured: ~8 ms vs 0.01 ms for
+    ``index_select`` on 1M x 11 with 2 threads); this gathers every leaf with one
+    ``index_select`` on the flattened index and reshapes to ``[B, K, ...]``.
+    """
+
+    def get(self, index):
+        if isinstance(index, torch.Tensor) and index.ndim >= 1 and index.dtype == torch.long:
+            flat = index.reshape(-1)
+            shape = index.shape
+            return self._storage.apply(
+                lambda t: t.index_select(0, flat).view(*shape, *t.shape[1:]), batch_size=shape
+            )
+        return super().get(index)
 
 
 class LaMoReplayBuffer:
@@ -207,7 +226,7 @@ class LaMoReplayBuffer:
         self.generator = torch.Generator().manual_seed(self.seed)
         self.sampler = SegmentSampler(new_starts, lengths, self.context_len, self.generator)
         self.replay_buffer = ReplayBuffer(
-            storage=TensorStorage(self.storage_data),
+            storage=SegmentStorage(self.storage_data),
             sampler=self.sampler,
             batch_size=self.batch_size,
             collate_fn=lambda x: x,
@@ -222,10 +241,10 @@ class LaMoReplayBuffer:
         data, info = self.replay_buffer.sample(batch_size or self.batch_size, return_info=True)
         mask = info["mask"]
         out = {}
+        pad = ~mask
         for key in SAMPLE_KEYS:
             v = data.get(key)
-            m = mask.view(mask.shape + (1,) * (v.ndim - 2))
-            out[key] = v * m if v.dtype != torch.bool else v & m
+            out[key] = v.masked_fill_(pad.view(mask.shape + (1,) * (v.ndim - 2)), 0)
         out["mask"] = mask
         return TensorDict(out, batch_size=mask.shape)
 
