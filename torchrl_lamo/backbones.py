@@ -300,6 +300,7 @@ class LanguageBackbone(nn.Module):
             table = getattr(decoder, pos_name, None)
             if table is not None:
                 table.register_forward_hook(self._zero_positions)
+        _use_fused_tanh_gelu(lm)
         self.finetune = "full"
 
     @property
@@ -377,6 +378,8 @@ class LanguageBackbone(nn.Module):
             kwargs.update(r=rank, lora_alpha=alpha)
         with _seeded(seed):
             inject_adapter_in_model(LoraConfig(**kwargs), self.lm)
+        if fused:
+            _use_dense_block_diagonal_matmul(self.lm)
         self._lora_targets = targets
 
     _lora_targets: tuple[str, ...] = ()
@@ -432,6 +435,47 @@ class LanguageBackbone(nn.Module):
             "trainable": sum(p.numel() for p in params if p.requires_grad),
             "lora": sum(p.numel() for n, p in self.lm.named_parameters() if "lora_" in n),
         }
+
+
+def _use_fused_tanh_gelu(model: nn.Module) -> None:
+    """Swap GPT-2's Python tanh-GELU (``gelu_new``: ~8 elementwise kernels) for PyTorch's
+    fused ``gelu(approximate="tanh")``: the same function (differences ~1e-7), one kernel."""
+    from transformers.activations import ACT2FN, NewGELUActivation
+
+    fused = ACT2FN["gelu_pytorch_tanh"]
+    for module in model.modules():
+        for name, child in module.named_children():
+            if type(child) is NewGELUActivation:
+                setattr(module, name, fused)
+
+
+def _use_dense_block_diagonal_matmul(model: nn.Module) -> None:
+    """Make peft's block-diagonal LoRA-B run as one dense matmul.
+
+    peft computes ``x @ blockdiag(B)`` with an einsum that permutes ``x`` and the
+    output into and out of a batched matmul (two full copies of a ``[tokens, 3*hidden]``
+    tensor per call, forward and backward). Materialising the tiny block-diagonal
+    matrix (``[3*hidden, 3r]``) and calling one ``F.linear`` gives the same values and
+    gradients with contiguous outputs. Parameters are untouched.
+    """
+    from peft.tuners.lora.variants import BlockDiagonalLinear
+
+    dense_cls = _dense_block_diagonal_class()
+    for module in model.modules():
+        if type(module) is BlockDiagonalLinear:
+            module.__class__ = dense_cls
+
+
+def _dense_block_diagonal_class():
+    from peft.tuners.lora.variants import BlockDiagonalLinear
+
+    class DenseBlockDiagonalLinear(BlockDiagonalLinear):
+        """peft's block-diagonal linear, computed as one dense ``F.linear``."""
+
+        def forward(self, x: torch.Tensor) -> torch.Tensor:
+            return F.linear(x, self.weight_as_blockdiagonal_matrix())
+
+    return DenseBlockDiagonalLinear
 
 
 def _chunk_ce_sum(head: nn.Module, hidden: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
