@@ -67,6 +67,17 @@ def collect_episodes(
     from tqdm.auto import tqdm
 
     gen = torch.Generator().manual_seed(seed)
+    # small batched forward passes: one thread avoids thread-pool stalls on busy cores
+    # (measured 5 ms vs 0.05 ms per call with 2 threads while the other core was loaded)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        return _collect(policy, env_id, transitions, seed, num_envs, progress, gen, gym, EpisodeBuffer, tqdm)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _collect(policy, env_id, transitions, seed, num_envs, progress, gen, gym, EpisodeBuffer, tqdm):
     envs = [gym.make(env_id) for _ in range(num_envs)]
     next_seed = [seed * 10**6]
     cur = [None] * num_envs
