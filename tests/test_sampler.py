@@ -89,16 +89,20 @@ def test_length_weighting_uniform_start_and_rtg():
     # RTG at an episode start equals the episode return / scale
     rew = synthetic_loader_td(lengths)["next", "reward"][:, 0].double()
     rets = torch.stack([s.sum() for s in torch.split(rew, lengths)])
-    b = rb.sample()
-    first = (b["timestep"] == 0) & b["mask"]
-    traj = torch.repeat_interleave(torch.arange(4), torch.tensor(lengths))
-    # the obs at t=0 identifies the trajectory via the stored data
-    sd = rb.storage_data
-    starts = torch.nonzero(sd["timestep"] == 0).squeeze(1)
-    np.testing.assert_allclose(sd["return_to_go"][starts, 0].numpy(), (rets / 1000).numpy(), rtol=1e-6)
-    got = b["return_to_go"][first][:, 0]
-    assert first.any() and torch.isin(got, sd["return_to_go"][starts, 0]).all()
-    assert traj.numel() == rb.num_transitions
+    b, info = rb.sample(return_info=True)
+    first = b["mask"].int().argmax(1)  # first real step of each row
+    at_start = b["timestep"][torch.arange(4000), first] == 0
+    assert at_start.sum() > 20
+    got = b["return_to_go"][torch.arange(4000), first, 0][at_start]
+    want = (rets / 1000.0)[info["trajectory"][at_start]].float()
+    torch.testing.assert_close(got, want)
+    # and every return-to-go is the sum of the remaining rewards of its episode
+    row = int(torch.nonzero(at_start)[0])
+    t = info["trajectory"][row]
+    seg = b["return_to_go"][row, :, 0][b["mask"][row]]
+    ep_rew = torch.split(rew, lengths)[t]
+    ref = torch.flip(torch.cumsum(torch.flip(ep_rew, [0]), 0), [0])[: seg.numel()] / 1000.0
+    torch.testing.assert_close(seg, ref.float())
 
 
 def test_timestep_clamped():

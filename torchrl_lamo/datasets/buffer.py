@@ -236,8 +236,13 @@ class LaMoReplayBuffer:
         self.act_dim = int(act.shape[-1])
 
     # ------------------------------------------------------------------ sampling
-    def sample(self, batch_size: int | None = None) -> TensorDict:
-        """A ``[B, K]`` TensorDict of segments (keys in the module docstring)."""
+    def sample(self, batch_size: int | None = None, return_info: bool = False):
+        """A ``[B, K]`` TensorDict of segments (keys in the module docstring).
+
+        With ``return_info=True`` also returns the sampler's info dict
+        (``index`` [B, K] into :attr:`storage_data`, ``mask``, ``trajectory``
+        (position among the kept trajectories) and ``start`` [B]).
+        """
         data, info = self.replay_buffer.sample(batch_size or self.batch_size, return_info=True)
         mask = info["mask"]
         out = {}
@@ -246,7 +251,8 @@ class LaMoReplayBuffer:
             v = data.get(key)
             out[key] = v.masked_fill_(pad.view(mask.shape + (1,) * (v.ndim - 2)), 0)
         out["mask"] = mask
-        return TensorDict(out, batch_size=mask.shape)
+        td = TensorDict(out, batch_size=mask.shape)
+        return (td, info) if return_info else td
 
     def __iter__(self):
         while True:
