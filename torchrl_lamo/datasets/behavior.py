@@ -233,9 +233,15 @@ def train_policy(
     lr: float = 3e-4,
     band: tuple[float, float] | None = None,
     num_threads: int = 1,
+    eval_every_near: int = 1000,
+    near_fraction: float = 0.8,
 ) -> dict:
     """Train (or resume training) a SAC behaviour policy until an evaluation lands
     in the medium band or ``steps`` environment steps are done.
+
+    Evaluations run every ``eval_every`` steps, and every ``eval_every_near`` steps
+    once the last evaluation reached ``near_fraction`` of the band's lower edge, so
+    a fast-improving policy is not stepped over the (narrow) band.
 
     Returns a summary dict; on success the actor (safetensors) and card (JSON) are
     written to ``out_dir`` (default: the package's ``policies/`` folder).
@@ -363,16 +369,17 @@ def train_policy(
             if metrics:
                 pbar.set_postfix(alpha=f"{metrics['alpha']:.3f}", last_eval=state["evals"][-1]["mean"] if state["evals"] else None)
             if state["frames"] >= state["next_eval"]:
-                state["next_eval"] += eval_every
                 rets = evaluate_policy(BatchedPolicy(net), task.env_id, eval_episodes, seed=10_000 + seed)
                 ev = {"frames": state["frames"], "mean": float(rets.mean()), "std": float(rets.std()), "wall_s": state["wall_s"]}
+                near = ev["mean"] >= near_fraction * band[0]
+                state["next_eval"] = state["frames"] + (eval_every_near if near else eval_every)
                 state["evals"].append(ev)
                 logw.writerow([state["frames"], state["updates"], round(state["wall_s"], 1), ev["mean"], ev["std"],
                                metrics.get("alpha"), metrics.get("loss_q"), metrics.get("loss_actor")])
                 logf.flush()
                 tqdm.write(f"[train-policy] {task.name} frames={state['frames']} eval {ev['mean']:.1f} ± {ev['std']:.1f}")
                 if band[0] <= ev["mean"] <= band[1]:
-                    result = _finish(task, net, state, ev, seed, out_dir, rets, save_file)
+                    result = _finish(task, net, state, ev, seed, out_dir, rets, save_file, band)
                     state["done"] = True
                     state["result"] = result
                     save_checkpoint()
@@ -396,15 +403,20 @@ def train_policy(
     return result or {"frames": state["frames"], "done": False, "last_eval": state["evals"][-1] if state["evals"] else None}
 
 
-def _finish(task, net, state, ev, seed, out_dir, rets, save_file):
+def _finish(task, net, state, ev, seed, out_dir, rets, save_file, band):
+    from tqdm.auto import tqdm
+
     out_dir.mkdir(parents=True, exist_ok=True)
     st = out_dir / f"{task.name}-medium.safetensors"
     card = out_dir / f"{task.name}-medium.json"
     tensors = {k: v.detach().contiguous().clone() for k, v in net.state_dict().items()}
     tmp = st.with_name(st.name + ".tmp")
     save_file(tensors, str(tmp), metadata={"task": task.name, "env_id": task.env_id})
+    os.chmod(tmp, 0o644)
     os.replace(tmp, st)
     det = evaluate_policy(BatchedPolicy(net, deterministic=True), task.env_id, len(rets), seed=10_000 + seed)
+    # the stopping evaluation is selected for landing in the band; report a fresh one too
+    fresh = evaluate_policy(BatchedPolicy(net), task.env_id, len(rets), seed=20_000 + seed)
     info = {
         "task": task.name,
         "env_id": task.env_id,
@@ -414,7 +426,8 @@ def _finish(task, net, state, ev, seed, out_dir, rets, save_file):
         "gradient_updates": state["updates"],
         "train_wall_time_s": round(state["wall_s"], 1),
         "seed": seed,
-        "medium_band": list(task.medium_band),
+        "medium_band": list(band),
+        "train_command": f"python -m torchrl_lamo.datasets train-policy {task.name} --seed {seed}",
         "eval": {
             "episodes": int(len(rets)),
             "policy": "stochastic (tanh(loc + scale * eps)), as used for dataset generation",
@@ -423,10 +436,18 @@ def _finish(task, net, state, ev, seed, out_dir, rets, save_file):
             "normalized_score": float(task.normalized_score(rets.mean())),
             "reset_seeds": f"{10_000 + seed}..{10_000 + seed + len(rets) - 1}",
         },
+        "eval_independent": {
+            "episodes": int(len(fresh)),
+            "policy": "stochastic, fresh reset seeds (not used for the stopping decision)",
+            "return_mean": float(fresh.mean()),
+            "return_std": float(fresh.std()),
+            "normalized_score": float(task.normalized_score(fresh.mean())),
+            "reset_seeds": f"{20_000 + seed}..{20_000 + seed + len(fresh) - 1}",
+        },
         "eval_deterministic": {"return_mean": float(det.mean()), "return_std": float(det.std())},
         "eval_history": state["evals"],
         "versions": _versions(),
     }
     _atomic_json(info, card)
-    tqdm.write(f"[train-policy] {task.name}: in band {task.medium_band} -> wrote {st} and {card}")
+    tqdm.write(f"[train-policy] {task.name}: in band {tuple(band)} -> wrote {st} and {card}")
     return info
