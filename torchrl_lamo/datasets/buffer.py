@@ -7,7 +7,8 @@
     batch = rb.sample()   # TensorDict, batch_size=[64, 20]
 
 It is built from ``torchrl.data`` parts: the kept transitions live in a
-:class:`~torchrl.data.TensorStorage` (memory-mapped when the source is), segments
+:class:`~torchrl.data.TensorStorage` (in memory, preprocessed: normalised
+observations, scaled return-to-go; the full dataset stays memory-mapped in the loader cache), segments
 are drawn by :class:`SegmentSampler` (a :class:`torchrl.data.replay_buffers.Sampler`)
 and a :class:`~torchrl.data.ReplayBuffer` ties them together.
 
