@@ -179,11 +179,15 @@ class Evaluator:
     def n_envs(self) -> int:
         return len(self.targets) * self.episodes
 
-    def evaluate(self, actor, round_index: int = 0, seeds: Sequence[int] | None = None) -> list[dict]:
+    def evaluate(self, actor, round_index: int = 0, seeds: Sequence[int] | None = None,
+                 return_rollout: bool = False):
         """Run one round; returns one dict per target return::
 
             {target_return, mean_return, std_return, normalized_score, normalized_std,
              mean_length, episodes: [{seed, return, length, normalized_score}], wall_time_s}
+
+        With ``return_rollout=True`` also the rollout TensorDict ``[n_envs, T]``
+        (env ``i`` ran target ``targets[i // episodes]`` with seed ``seeds[i % episodes]``).
         """
         seeds = list(seeds) if seeds is not None else episode_seeds(self.seed, round_index, self.episodes)
         if len(seeds) != self.episodes:
@@ -213,7 +217,8 @@ class Evaluator:
             actor.train(was_training)
         wall = time.perf_counter() - start
         returns, lengths = episode_stats(td)
-        return self._summarise(returns, lengths, seeds, wall, env_steps=int(lengths.sum()))
+        results = self._summarise(returns, lengths, seeds, wall, env_steps=int(lengths.sum()))
+        return (results, td) if return_rollout else results
 
     def _policy_and_env(self, actor):
         cfg = actor.config
