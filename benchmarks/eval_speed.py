@@ -1,0 +1,301 @@
+"""Evaluation speed: one full evaluation round batched (ours) vs one episode at a time
+at batch 1 (the reference protocol), same actor, same episodes, same run.
+
+* **batched**: :class:`torchrl_lamo.evaluation.Evaluator` -- a ``SerialEnv`` of
+  ``episodes x targets`` Hopper envs (default 20 x 4 = 80), one actor call on the
+  whole batch per env step, TorchRL transforms for the rolling context / return-to-go.
+* **sequential**: a plain gymnasium loop, one episode after the other, one actor call
+  at batch 1 per env step over the same K-step context (the reference code's protocol).
+  Sequential batch-1 calls are expensive (GPT-2 small on this CPU: ~0.25 s each), so only
+  the first ``--seq-episodes`` episodes (spread over the targets) are run; the sequential
+  rate is their env steps / wall time, and the round's sequential time is extrapolated as
+  (env steps of the batched round) / (sequential rate). The script says so in its output.
+
+Both use the same actor (GPT-2-small shape by default, random init since GPT-2 weights
+are not reachable offline; the FLOP are those of GPT-2 small), in eval mode, the same
+episode seeds and target returns, episodes capped at ``--max-steps``. Env steps count
+real steps only (an episode stops at its first ``done``); in the batched round the actor
+still runs on the whole batch until the last episode ends, and that waste is reported
+(``batch_utilisation``).
+
+Model FLOP per actor call = forward matmuls + attention (``benchmarks/_common.py``),
+counted by hooks on one call at each batch size; FLOP/s is reported over the actor's
+own time and over the whole wall time (which also holds the env steps), against the
+dense-matmul peak measured in the same run.
+
+    python benchmarks/eval_speed.py                       # CPU: GPT-2 small, 25-step cap, ~6-9 min
+    python benchmarks/eval_speed.py --device cuda --max-steps 1000 --seq-episodes 4
+    python benchmarks/eval_speed.py --backbone gpt2-tiny --episodes 2 --targets 3600,1800 --max-steps 5 --seq-episodes 2
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import os
+import sys
+import time
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import _common as C  # noqa: E402
+
+
+class _TimedPredict:
+    """Wraps ``actor.predict`` to accumulate the time spent in actor calls."""
+
+    def __init__(self, actor, device):
+        self.actor, self.device = actor, device
+        self.inner = actor.predict
+        self.seconds, self.calls, self.rows = 0.0, 0, 0
+        actor.predict = self
+
+    def __call__(self, *args, **kwargs):
+        C.sync(self.device)
+        t0 = time.perf_counter()
+        out = self.inner(*args, **kwargs)
+        C.sync(self.device)
+        self.seconds += time.perf_counter() - t0
+        self.calls += 1
+        self.rows += int(np.prod(args[1].shape[:-2])) if len(args) > 1 else 0
+        return out
+
+    def reset(self):
+        self.seconds, self.calls, self.rows = 0.0, 0, 0
+
+    def restore(self):
+        self.actor.predict = self.inner
+
+
+def _forward_flop(actor, batch: int, K: int, device) -> float:
+    cfg = actor.config
+    counter = C.ModelFlopCounter(actor)
+    bb = actor.backbone
+    lmcfg = bb.lm.config
+    n_heads = lmcfg.num_attention_heads
+    head_dim = getattr(lmcfg, "head_dim", None) or lmcfg.hidden_size // n_heads
+    counter.watch_decoder(bb.decoder, bb.num_layers, n_heads * head_dim)
+    with torch.no_grad(), counter.active():
+        actor.predict(
+            torch.zeros(batch, K, 1, device=device), torch.zeros(batch, K, cfg.obs_dim, device=device),
+            torch.zeros(batch, K, cfg.act_dim, device=device), torch.zeros(batch, K, dtype=torch.long, device=device),
+            torch.ones(batch, K, dtype=torch.bool, device=device),
+        )
+    counter.remove()
+    return counter.total
+
+
+def sequential_episode(actor, env, seed: int, target: float, K: int, scale: float, max_steps: int, device,
+                       low: torch.Tensor, high: torch.Tensor, autocast) -> tuple[float, int]:
+    """One episode at batch 1: rolling K-step context, one actor call per env step."""
+    cfg = actor.config
+    obs_ctx = torch.zeros(1, K, cfg.obs_dim, device=device)
+    act_ctx = torch.zeros(1, K, cfg.act_dim, device=device)
+    rtg_ctx = torch.zeros(1, K, 1, device=device)
+    t_ctx = torch.zeros(1, K, dtype=torch.long, device=device)
+    m_ctx = torch.zeros(1, K, dtype=torch.bool, device=device)
+    obs, _ = env.reset(seed=int(seed))
+    ret, steps = 0.0, 0
+    while steps < max_steps:
+        o = torch.as_tensor(obs, dtype=torch.float32, device=device)
+        obs_ctx = torch.cat([obs_ctx[:, 1:], o.view(1, 1, -1)], 1)
+        act_ctx = torch.cat([act_ctx[:, 1:], torch.zeros(1, 1, cfg.act_dim, device=device)], 1)
+        rtg_ctx = torch.cat([rtg_ctx[:, 1:], torch.full((1, 1, 1), (target - ret) / scale, device=device)], 1)
+        t_ctx = torch.cat([t_ctx[:, 1:], torch.full((1, 1), steps, dtype=torch.long, device=device)], 1)
+        m_ctx = torch.cat([m_ctx[:, 1:], torch.ones(1, 1, dtype=torch.bool, device=device)], 1)
+        with torch.no_grad(), autocast():
+            pred = actor.predict(rtg_ctx, obs_ctx, act_ctx, t_ctx, m_ctx)
+        a = pred[0, -1].float().clamp(low.to(device), high.to(device))
+        act_ctx[0, -1] = a
+        obs, r, term, trunc, _ = env.step(a.cpu().numpy().astype(np.float64))
+        ret += float(r)
+        steps += 1
+        if term or trunc:
+            break
+    return ret, steps
+
+
+def main(argv=None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    p.add_argument("--backbone", default="gpt2", help="backbone name (random init unless --pretrained)")
+    p.add_argument("--pretrained", action="store_true")
+    p.add_argument("--finetune", default="lora")
+    p.add_argument("--task", default="hopper")
+    p.add_argument("--episodes", type=int, default=20, help="episodes per target return")
+    p.add_argument("--targets", default="3600,2600,2200,1800")
+    p.add_argument("--max-steps", type=int, default=None, help="episode cap (default 25 on CPU, 1000 on CUDA)")
+    p.add_argument("--seq-episodes", type=int, default=None,
+                   help="sequential episodes actually run (default 4 on CPU, 8 on CUDA; 0 = all)")
+    p.add_argument("--context", type=int, default=20)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--fp32", action="store_true", help="no bf16 autocast on CUDA")
+    p.add_argument("--peak-size", type=int, default=None)
+    p.add_argument("--peak-seconds", type=float, default=2.0)
+    p.add_argument("--out", default=None, help="JSON path (default benchmarks/results/eval_speed_<device>.json)")
+    args = p.parse_args(argv)
+
+    from torchrl_lamo import LaMoActor
+    from torchrl_lamo.evaluation import Evaluator, episode_seeds
+    from torchrl_lamo.tasks import get_task
+
+    device = torch.device(args.device)
+    cpu = device.type == "cpu"
+    max_steps = args.max_steps or (25 if cpu else 1000)
+    seq_n = args.seq_episodes if args.seq_episodes is not None else (4 if cpu else 8)
+    use_bf16 = device.type == "cuda" and not args.fp32
+    autocast = (lambda: torch.autocast("cuda", dtype=torch.bfloat16)) if use_bf16 else contextlib.nullcontext
+    task = get_task(args.task)
+    targets = [float(t) for t in args.targets.split(",")]
+    out_path = Path(args.out) if args.out else C.RESULTS / f"eval_speed_{device.type}.json"
+    result = {"benchmark": "eval_speed", "command": C.command_line(), "args": vars(args),
+              "machine": C.machine_info(device), "max_steps": max_steps}
+
+    env0 = gym.make(task.env_id)
+    obs_dim, act_dim = env0.observation_space.shape[0], env0.action_space.shape[0]
+    low = torch.as_tensor(env0.action_space.low, dtype=torch.float32)
+    high = torch.as_tensor(env0.action_space.high, dtype=torch.float32)
+    torch.manual_seed(args.seed)
+    actor = LaMoActor.from_pretrained(args.backbone, obs_dim=obs_dim, act_dim=act_dim, pretrained=args.pretrained,
+                                      finetune=args.finetune, seed=args.seed, max_ep_len=task.max_ep_len).to(device)
+    actor.eval()
+    K = args.context
+    n_envs = len(targets) * args.episodes
+    flop_batched = _forward_flop(actor, n_envs, K, device)
+    flop_one = _forward_flop(actor, 1, K, device)
+    result["actor"] = {"backbone": args.backbone, "pretrained": args.pretrained, "params": actor.parameter_counts(),
+                       "context_len": K, "tokens_per_call_per_env": 3 * K,
+                       "model_flop_per_call": {"batched": flop_batched, "batch1": flop_one}}
+
+    # ---------------------------------------------------------------- batched round
+    ev = Evaluator(task, targets=targets, episodes=args.episodes, context_len=K, max_episode_steps=max_steps,
+                   seed=args.seed, device=device, autocast_dtype=torch.bfloat16 if use_bf16 else None)
+    seeds = episode_seeds(args.seed, 0, args.episodes)
+    ev._seed_table[:] = [int(s) for s in seeds] * len(targets)
+    _, env = ev._policy_and_env(actor)
+    env.reset()  # start the sub-envs before timing
+    peak_before = C.matmul_peak(device, args.peak_size, args.peak_seconds)
+    timer = _TimedPredict(actor, device)
+    load0 = os.getloadavg()
+    t0 = time.perf_counter()
+    res = ev.evaluate(actor, round_index=0, seeds=seeds)
+    batched_wall = time.perf_counter() - t0
+    b_calls, b_actor_s = timer.calls, timer.seconds
+    lengths = [e["length"] for r in res for e in r["episodes"]]
+    returns = [e["return"] for r in res for e in r["episodes"]]
+    env_steps = int(sum(lengths))
+    ev.close()
+    batched = {
+        "n_envs": n_envs, "wall_s": batched_wall, "env_steps": env_steps, "actor_calls": b_calls,
+        "actor_s": b_actor_s, "env_and_overhead_s": batched_wall - b_actor_s,
+        "env_steps_per_s": env_steps / batched_wall,
+        "batch_utilisation": env_steps / max(1, b_calls * n_envs),
+        "model_flop": b_calls * flop_batched,
+        "model_flops_wall": b_calls * flop_batched / batched_wall,
+        "model_flops_actor": b_calls * flop_batched / max(b_actor_s, 1e-9),
+        "mean_length": float(np.mean(lengths)), "max_length": int(max(lengths)),
+        "loadavg_before": list(load0), "loadavg_after": list(os.getloadavg()),
+    }
+    print(f"[eval_speed] batched: {env_steps} env steps in {batched_wall:.1f} s "
+          f"({batched['env_steps_per_s']:.1f}/s), {b_calls} actor calls at batch {n_envs}, "
+          f"actor {b_actor_s:.1f} s", flush=True)
+
+    # ---------------------------------------------------------------- sequential (reference protocol)
+    # Episode i of the batched layout: target i // episodes, seed seeds[i % episodes].
+    order = list(range(n_envs))
+    if seq_n and seq_n < n_envs:
+        # spread over the targets: first the first episode of each target, then the second ...
+        order = sorted(order, key=lambda i: (i % args.episodes, i // args.episodes))[:seq_n]
+    timer.reset()
+    env1 = gym.make(task.env_id)
+    load0 = os.getloadavg()
+    t0 = time.perf_counter()
+    seq_eps = []
+    for i in order:
+        tgt, sd = targets[i // args.episodes], seeds[i % args.episodes]
+        r, n = sequential_episode(actor, env1, sd, tgt, K, ev.return_scale, max_steps, device, low, high, autocast)
+        seq_eps.append({"index": i, "target": tgt, "seed": sd, "return": r, "length": n,
+                        "batched_return": returns[i], "batched_length": lengths[i]})
+    seq_wall = time.perf_counter() - t0
+    timer.restore()
+    seq_steps = sum(e["length"] for e in seq_eps)
+    seq_rate = seq_steps / seq_wall
+    extrapolated = len(order) < n_envs
+    seq = {
+        "episodes_run": len(order), "episodes_in_round": n_envs, "extrapolated": extrapolated,
+        "wall_s": seq_wall, "env_steps": seq_steps, "actor_calls": timer.calls, "actor_s": timer.seconds,
+        "env_steps_per_s": seq_rate,
+        "round_wall_s_estimate": env_steps / seq_rate,
+        "model_flops_wall": timer.calls * flop_one / seq_wall,
+        "model_flops_actor": timer.calls * flop_one / max(timer.seconds, 1e-9),
+        "ms_per_actor_call": 1000 * timer.seconds / max(1, timer.calls),
+        "episodes": seq_eps,
+        "max_abs_return_diff_vs_batched": max(abs(e["return"] - e["batched_return"]) for e in seq_eps),
+        "lengths_equal_batched": all(e["length"] == e["batched_length"] for e in seq_eps),
+        "loadavg_before": list(load0), "loadavg_after": list(os.getloadavg()),
+    }
+    peak_after = C.matmul_peak(device, args.peak_size, args.peak_seconds)
+    peak = max(peak_before["peak_flops"], peak_after["peak_flops"])
+    for d in (batched, seq):
+        d["fraction_of_peak_wall"] = d["model_flops_wall"] / peak
+        d["fraction_of_peak_actor"] = d["model_flops_actor"] / peak
+    result.update(
+        batched=batched, sequential=seq, matmul_peak_before=peak_before, matmul_peak_after=peak_after,
+        matmul_peak_flops=peak, speedup=batched["env_steps_per_s"] / seq_rate,
+        note=("sequential rate measured on %d of %d episodes and extrapolated to the round" % (len(order), n_envs))
+        if extrapolated else "all episodes run sequentially",
+        loadavg_end=list(os.getloadavg()),
+    )
+    print(f"[eval_speed] sequential: {seq_steps} env steps in {seq_wall:.1f} s ({seq_rate:.2f}/s, "
+          f"{seq['ms_per_actor_call']:.1f} ms/call) on {len(order)} episodes; speedup {result['speedup']:.2f}x; "
+          f"batched actor at {100 * batched['fraction_of_peak_actor']:.1f}% of {C.fmt_flops(peak)}FLOP/s "
+          f"({100 * batched['fraction_of_peak_wall']:.1f}% over the wall), batch-1 actor at "
+          f"{100 * seq['fraction_of_peak_actor']:.1f}%", flush=True)
+    C.write_json(out_path, result)
+    write_markdown(result, out_path.with_suffix(".md"))
+    print(f"[eval_speed] wrote {out_path}")
+    return result
+
+
+def write_markdown(r: dict, path: Path) -> None:
+    m, b, s = r["machine"], r["batched"], r["sequential"]
+    lines = [
+        "# Evaluation speed",
+        "",
+        f"- date: {m['date_utc']}; device: {m['device']} ({m.get('gpu') or m['cpu_model']}, {m['cpu_cores']} cores)",
+        "- versions: " + ", ".join(f"{k} {v}" for k, v in m["versions"].items()),
+        f"- command: `{r['command']}`",
+        f"- load average at start {m['loadavg_start']}, at end {r['loadavg_end']}",
+        f"- actor: {r['actor']['backbone']} (pretrained={r['actor']['pretrained']}), K={r['actor']['context_len']}; "
+        f"{b['n_envs']} episodes ({r['args']['episodes']} x {len(r['args']['targets'].split(','))} targets), "
+        f"cap {r['max_steps']} steps; {r['note']}",
+        "",
+        "| mode | env steps | wall (s) | env steps/s | actor calls | ms/call | actor share of wall | "
+        "model FLOP/s (actor) | % of peak (actor) | % of peak (wall) |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for name, d in (("batched (ours)", b), ("sequential batch 1 (reference)", s)):
+        lines.append(
+            f"| {name} | {d['env_steps']} | {d['wall_s']:.2f} | {d['env_steps_per_s']:.2f} | {d['actor_calls']} | "
+            f"{1000 * d['actor_s'] / max(1, d['actor_calls']):.1f} | {100 * d['actor_s'] / d['wall_s']:.0f}% | "
+            f"{C.fmt_flops(d['model_flops_actor'])} | {100 * d['fraction_of_peak_actor']:.1f}% | "
+            f"{100 * d['fraction_of_peak_wall']:.1f}% |"
+        )
+    lines += [
+        "",
+        f"**Speedup (env steps/s, batched / sequential): {r['speedup']:.2f}x**; matmul peak "
+        f"{C.fmt_flops(r['matmul_peak_flops'])}FLOP/s ({r['matmul_peak_before']['dtype']}); batch utilisation "
+        f"{100 * b['batch_utilisation']:.0f}% (finished episodes still ride along until the last one ends); "
+        f"sequential vs batched returns max |diff| {s['max_abs_return_diff_vs_batched']:.3g}, "
+        f"lengths equal: {s['lengths_equal_batched']}.",
+        "",
+    ]
+    path.write_text("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()

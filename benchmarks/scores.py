@@ -1,0 +1,370 @@
+"""Score table: LaMo vs TorchRL's DT vs the paper's DT vs BC over a (task, ratio, seed)
+grid, one budget (an example-script preset) for all, on the same data and evaluator.
+
+Each run is one subprocess of an example script, into its own folder
+``<runs-dir>/<algo>/<task>-r<ratio>-s<seed>``:
+
+=============  ==========================================================================
+lamo           ``examples/offline_lamo.py --preset P``
+dt-paper       ``examples/offline_lamo.py --preset P --backbone dt-paper --no-pretrained
+               --finetune full --no-mlp-embedding --lm-weight 0 --n-layers 3`` (the paper's DT)
+torchrl-dt     ``examples/offline_dt.py --preset P`` (TorchRL's DecisionTransformer + DTLoss)
+bc             ``examples/offline_bc.py --preset P`` (MLP on states)
+=============  ==========================================================================
+
+Resumable: a run whose ``results.json`` says ``finished`` is read, not rerun; an
+unfinished one is continued with ``--resume``. An algorithm whose script is missing is
+reported as such. Runs go seed-major (every algorithm at seed 0 first), so a grid cut
+short by ``--time-budget`` is still balanced.
+
+Outputs (prefix ``benchmarks/results/scores`` for the ``cpu`` preset,
+``benchmarks/results/scores_<preset>`` otherwise): ``.json`` (every run and cell),
+``.md`` (mean +/- std normalised score per cell beside the paper's numbers) and ``.png``.
+
+    python benchmarks/scores.py --preset smoke                          # tiny generated data, ~1-2 min
+    python benchmarks/scores.py --preset cpu --tasks hopper --ratios 0.01 --seeds 0,1,2
+    python benchmarks/scores.py --preset paper --tasks hopper,halfcheetah,walker2d \\
+        --ratios 0.005,0.01,0.1,1 --seeds 0,1,2 --extra "--device cuda"    # the GPU grid
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import shlex
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import _common as C  # noqa: E402
+
+ROOT = C.ROOT
+ALGOS = {
+    "lamo": dict(script="examples/offline_lamo.py", extra=[], paper="LaMo", label="LaMo (ours)"),
+    "dt-paper": dict(script="examples/offline_lamo.py",
+                     extra=["--backbone", "dt-paper", "--no-pretrained", "--finetune", "full",
+                            "--no-mlp-embedding", "--lm-weight", "0", "--n-layers", "3"],
+                     paper="DT", label="DT, paper's (LaMo code path)"),
+    "torchrl-dt": dict(script="examples/offline_dt.py", extra=[], paper="DT", label="TorchRL DT"),
+    "bc": dict(script="examples/offline_bc.py", extra=[], paper="BC", label="BC"),
+}
+
+# LAMO_FACTS.md: MuJoCo medium, normalised, mean of 3 seeds: LaMo / DT / CQL / IQL / BC.
+PAPER = {
+    ("hopper", 0.005): dict(LaMo=57.0, DT=35.8, CQL=37.9, IQL=41.1, BC=47.0),
+    ("hopper", 0.01): dict(LaMo=52.0, DT=41.9, CQL=39.8, IQL=51.3, BC=50.0),
+    ("hopper", 0.1): dict(LaMo=73.7, DT=57.3, CQL=59.8, IQL=50.6, BC=44.4),
+    ("hopper", 1.0): dict(LaMo=74.1, DT=60.9, CQL=61.6, IQL=62.8, BC=47.8),
+    ("halfcheetah", 0.005): dict(LaMo=39.0, DT=22.4, CQL=40.5, IQL=34.9, BC=34.8),
+    ("halfcheetah", 0.01): dict(LaMo=40.6, DT=29.6, CQL=41.9, IQL=34.8, BC=37.2),
+    ("halfcheetah", 0.1): dict(LaMo=42.1, DT=41.7, CQL=45.0, IQL=46.7, BC=42.0),
+    ("halfcheetah", 1.0): dict(LaMo=42.5, DT=42.6, CQL=46.7, IQL=48.3, BC=42.2),
+    ("walker2d", 0.005): dict(LaMo=66.9, DT=16.7, CQL=51.9, IQL=30.9, BC=24.0),
+    ("walker2d", 0.01): dict(LaMo=74.5, DT=38.9, CQL=69.7, IQL=44.5, BC=65.3),
+    ("walker2d", 0.1): dict(LaMo=70.4, DT=70.2, CQL=75.2, IQL=69.5, BC=66.7),
+    ("walker2d", 1.0): dict(LaMo=73.3, DT=70.2, CQL=81.1, IQL=81.0, BC=57.5),
+}
+
+
+# --------------------------------------------------------------------------- smoke data
+def make_smoke_dataset(root: Path, task: str = "hopper", n_episodes: int = 12, seed: int = 0) -> Path:
+    """A tiny real Minari dataset of random-action episodes (seconds), for ``--preset smoke``."""
+    import warnings
+
+    import gymnasium as gym
+    import numpy as np
+    from minari.data_collector import EpisodeBuffer
+
+    from torchrl_lamo.tasks import get_task
+
+    t = get_task(task)
+    dataset_id = f"torchrl_lamo/{t.name}/medium-v0"
+    path = root / dataset_id
+    if (path / "data" / "metadata.json").exists():
+        return path
+    import minari
+
+    rng = np.random.default_rng(seed)
+    eps = []
+    for i in range(n_episodes):
+        env = gym.make(t.env_id, max_episode_steps=int(rng.integers(10, 60)))
+        o, _ = env.reset(seed=seed * 1000 + i)
+        obs, act, rew, term, trunc = [o], [], [], [], []
+        while True:
+            a = (rng.uniform(-1, 1, size=env.action_space.shape) * 0.3).astype(np.float32)
+            o, r, te, tr, _ = env.step(a)
+            obs.append(o), act.append(a), rew.append(float(r)), term.append(bool(te)), trunc.append(bool(tr))
+            if te or tr:
+                break
+        env.close()
+        eps.append(EpisodeBuffer(id=i, seed=seed * 1000 + i, observations=np.stack(obs), actions=np.stack(act),
+                                 rewards=rew, terminations=term, truncations=trunc, infos={}))
+    old = os.environ.get("MINARI_DATASETS_PATH")
+    os.environ["MINARI_DATASETS_PATH"] = str(root)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            minari.create_dataset_from_buffers(
+                dataset_id=dataset_id, buffer=eps, env=t.env_id, eval_env=t.env_id, algorithm_name="random-0.3",
+                author="benchmarks/scores.py smoke", author_email="n/a", code_permalink="benchmarks/scores.py",
+                ref_min_score=t.ref_min_score, ref_max_score=t.ref_max_score)
+    finally:
+        if old is None:
+            os.environ.pop("MINARI_DATASETS_PATH", None)
+        else:
+            os.environ["MINARI_DATASETS_PATH"] = old
+    return path
+
+
+# --------------------------------------------------------------------------- runs
+def _read_results(run_dir: Path) -> dict | None:
+    try:
+        return json.loads((run_dir / "results.json").read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def _has_checkpoint(run_dir: Path) -> bool:
+    try:
+        from torchrl_lamo.training import STATE, WEIGHTS
+    except ImportError:
+        return False
+    return (run_dir / STATE).exists() and (run_dir / WEIGHTS).exists()
+
+
+def run_command(algo: str, preset: str, task: str, ratio: float, seed: int, run_dir: Path,
+                dataset: str | None, extra: list[str], resume: bool) -> list[str]:
+    spec = ALGOS[algo]
+    if resume:
+        return [sys.executable, str(ROOT / spec["script"]), "--resume", str(run_dir)]
+    cmd = [sys.executable, str(ROOT / spec["script"]), "--preset", preset, "--env", task, "--ratio", f"{ratio:g}",
+           "--seed", str(seed), "--out", str(run_dir), *spec["extra"], *extra]
+    if dataset:
+        cmd += ["--dataset", dataset]
+    return cmd
+
+
+def do_run(algo, preset, task, ratio, seed, runs_dir: Path, dataset, extra, timeout, dry_run) -> dict:
+    run_dir = runs_dir / algo / f"{task}-r{ratio:g}-s{seed}"
+    rec = {"algo": algo, "task": task, "ratio": ratio, "seed": seed, "run_dir": str(run_dir)}
+    script = ROOT / ALGOS[algo]["script"]
+    if not script.exists():
+        return {**rec, "status": "missing-script", "detail": f"{ALGOS[algo]['script']} does not exist (yet)"}
+    res = _read_results(run_dir)
+    if res is not None and res.get("finished"):
+        return {**rec, **_summary(res), "status": "done (cached)"}
+    resume = _has_checkpoint(run_dir)
+    cmd = run_command(algo, preset, task, ratio, seed, run_dir, dataset, extra, resume)
+    if not resume and run_dir.exists():
+        cmd.append("--overwrite")  # an unfinished run without a checkpoint: start it again
+    rec["command"] = " ".join(shlex.quote(c) for c in cmd)
+    if dry_run:
+        return {**rec, "status": "dry-run"}
+    run_dir.parent.mkdir(parents=True, exist_ok=True)
+    log = run_dir.parent / f"{run_dir.name}.log"
+    t0 = time.perf_counter()
+    print(f"[scores] {algo} {task} r={ratio:g} s={seed}: {rec['command']}", flush=True)
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "TOKENIZERS_PARALLELISM": "false", "TQDM_DISABLE": "1"}
+    try:
+        with open(log, "w") as f:
+            proc = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT, cwd=ROOT, env=env, timeout=timeout)
+        rc = proc.returncode
+    except subprocess.TimeoutExpired:
+        rc = "timeout"
+    rec["wall_s"] = time.perf_counter() - t0
+    rec["log"] = str(log)
+    res = _read_results(run_dir)
+    if rc == 0 and res is not None and res.get("finished"):
+        print(f"[scores]   score {res.get('score')} in {rec['wall_s']:.0f} s", flush=True)
+        return {**rec, **_summary(res), "status": "done"}
+    tail = log.read_text()[-1500:] if log.exists() else ""
+    print(f"[scores]   FAILED ({rc}); log {log}:\n{tail[-600:]}", flush=True)
+    return {**rec, "status": f"failed ({rc})", "detail": tail}
+
+
+def _summary(res: dict) -> dict:
+    tr = res.get("train") or {}
+    cfg = res.get("config") or {}
+    return {
+        "score": res.get("score"),
+        "score_detail": res.get("score_detail"),
+        "train_wall_time_s": tr.get("wall_time_s"),
+        "train_steps": tr.get("steps"),
+        "script_wall_time_s": res.get("script_wall_time_s"),
+        "params": res.get("params"),
+        "backbone": cfg.get("backbone"),
+        "n_evals": len(res.get("evals") or []),
+    }
+
+
+# --------------------------------------------------------------------------- tables
+def cells(runs: list[dict]) -> list[dict]:
+    groups: dict = {}
+    for r in runs:
+        if r.get("score") is None:
+            continue
+        groups.setdefault((r["algo"], r["task"], float(r["ratio"])), []).append(float(r["score"]))
+    out = []
+    for (algo, task, ratio), scores in sorted(groups.items()):
+        n = len(scores)
+        mean = sum(scores) / n
+        std = math.sqrt(sum((s - mean) ** 2 for s in scores) / n) if n > 1 else 0.0
+        paper = PAPER.get((task, ratio), {}).get(ALGOS[algo]["paper"])
+        out.append({"algo": algo, "task": task, "ratio": ratio, "n_seeds": n, "scores": scores,
+                    "mean": mean, "std": std, "paper": paper, "paper_column": ALGOS[algo]["paper"]})
+    return out
+
+
+def write_markdown(result: dict, path: Path) -> None:
+    m = result["machine"]
+    lines = [
+        f"# Scores ({result['preset']} preset)",
+        "",
+        f"- date: {m['date_utc']}; {m['cpu_model']}, {m['cpu_cores']} cores"
+        + (f", GPU {m['gpu']}" if m.get("gpu") else ""),
+        "- versions: " + ", ".join(f"{k} {v}" for k, v in m["versions"].items()),
+        f"- command: `{result['command']}`",
+        f"- load average at start {m['loadavg_start']}, at end {result.get('loadavg_end')}",
+        f"- budget: every algorithm runs its script's `{result['preset']}` preset (same data, sampler, evaluator); "
+        "score = the paper's rule (mean D4RL-normalised score over the evaluations in the last 20% of training, "
+        "best target return), mean +/- std over seeds (population std).",
+        "- paper: LaMo (ICLR 2024) Table, MuJoCo medium, GPT-2 small, 100K steps; both of our DT rows are compared "
+        "with the paper's DT column.",
+        "",
+        "| task | ratio | algorithm | ours (mean +/- std) | seeds | paper |",
+        "|---|---|---|---|---|---|",
+    ]
+    for c in result["cells"]:
+        paper = f"{c['paper']:.1f} ({c['paper_column']})" if c["paper"] is not None else "-"
+        lines.append(f"| {c['task']} | {c['ratio']:g} | {ALGOS[c['algo']]['label']} | {c['mean']:.1f} +/- "
+                     f"{c['std']:.1f} | {c['n_seeds']} | {paper} |")
+    missing = [r for r in result["runs"] if not str(r["status"]).startswith("done")]
+    if missing:
+        lines += ["", "Runs without a score:", ""]
+        for r in missing:
+            lines.append(f"- {r['algo']} {r['task']} r={r['ratio']:g} s={r['seed']}: {r['status']}"
+                         + (f" -- {r['detail'].strip().splitlines()[-1][:200]}" if r.get("detail") else ""))
+    done = [r for r in result["runs"] if str(r["status"]).startswith("done")]
+    if done:
+        lines += ["", "| run | score | train wall (s) | script wall (s) | steps |", "|---|---|---|---|---|"]
+        for r in done:
+            lines.append(f"| {r['algo']} {r['task']} r={r['ratio']:g} s={r['seed']} | {r['score']:.1f} | "
+                         f"{(r.get('train_wall_time_s') or 0):.0f} | {(r.get('script_wall_time_s') or 0):.0f} | "
+                         f"{r.get('train_steps')} |")
+    lines.append("")
+    path.write_text("\n".join(lines))
+
+
+def plot(result: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    cs = result["cells"]
+    groups = sorted({(c["task"], c["ratio"]) for c in cs})
+    algos = [a for a in ALGOS if any(c["algo"] == a for c in cs)]
+    fig, ax = plt.subplots(figsize=(max(5, 2.2 * len(groups) * max(1, len(algos)) / 2), 4))
+    width = 0.8 / max(1, len(algos))
+    for j, algo in enumerate(algos):
+        xs, ys, es, ps = [], [], [], []
+        for i, g in enumerate(groups):
+            c = next((c for c in cs if c["algo"] == algo and (c["task"], c["ratio"]) == g), None)
+            if c is None:
+                continue
+            xs.append(i + (j - (len(algos) - 1) / 2) * width)
+            ys.append(c["mean"]), es.append(c["std"]), ps.append(c["paper"])
+        ax.bar(xs, ys, width, yerr=es, capsize=3, label=ALGOS[algo]["label"])
+        px = [x for x, p in zip(xs, ps) if p is not None]
+        py = [p for p in ps if p is not None]
+        ax.scatter(px, py, marker="_", s=400, color="black", zorder=3,
+                   label="paper" if j == 0 else None)
+    ax.set_xticks(range(len(groups)))
+    ax.set_xticklabels([f"{t}\nratio {r:g}" for t, r in groups])
+    ax.set_ylabel("D4RL-normalised score")
+    ax.set_title(f"LaMo vs DT vs BC ({result['preset']} preset; black: paper)")
+    ax.axhline(0, color="grey", lw=0.5)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def main(argv=None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--preset", default="cpu", help="preset of every example script: smoke, cpu or paper")
+    p.add_argument("--tasks", default="hopper")
+    p.add_argument("--ratios", default="0.01")
+    p.add_argument("--seeds", default="0,1,2")
+    p.add_argument("--algos", default=",".join(ALGOS), help=f"comma list of {list(ALGOS)}")
+    p.add_argument("--dataset", default=None, help="dataset name/path passed to every run (default: the task's)")
+    p.add_argument("--extra", default="", help="extra flags for every run, e.g. '--device cuda'")
+    p.add_argument("--runs-dir", default=None, help="where runs go (default runs/scores/<preset>)")
+    p.add_argument("--out-prefix", default=None, help="output prefix (default benchmarks/results/scores[_<preset>])")
+    p.add_argument("--timeout", type=float, default=None, help="seconds per run before it is killed")
+    p.add_argument("--time-budget", type=float, default=None, help="start no new run after this many seconds")
+    p.add_argument("--dry-run", action="store_true", help="print the commands only")
+    args = p.parse_args(argv)
+
+    algos = [a.strip() for a in args.algos.split(",") if a.strip()]
+    for a in algos:
+        if a not in ALGOS:
+            raise SystemExit(f"unknown algorithm {a!r}; known: {', '.join(ALGOS)}")
+    tasks = [t.strip() for t in args.tasks.split(",") if t.strip()]
+    ratios = [float(r) for r in args.ratios.split(",")]
+    seeds = [int(s) for s in args.seeds.split(",")]
+    runs_dir = Path(args.runs_dir) if args.runs_dir else ROOT / "runs" / "scores" / args.preset
+    prefix = Path(args.out_prefix) if args.out_prefix else (
+        C.RESULTS / ("scores" if args.preset == "cpu" else f"scores_{args.preset}"))
+    extra = shlex.split(args.extra)
+
+    import torch
+
+    device = torch.device("cuda" if "cuda" in args.extra and torch.cuda.is_available() else "cpu")
+    result = {"benchmark": "scores", "command": C.command_line(), "args": vars(args), "preset": args.preset,
+              "machine": C.machine_info(device), "runs": []}
+    t_start = time.perf_counter()
+    datasets = {}
+    for task in tasks:
+        if args.dataset:
+            datasets[task] = args.dataset
+        elif args.preset == "smoke":
+            datasets[task] = str(make_smoke_dataset(runs_dir / "data", task))
+        else:
+            datasets[task] = None
+    for seed in seeds:
+        for task in tasks:
+            for ratio in ratios:
+                for algo in algos:
+                    if args.time_budget and time.perf_counter() - t_start > args.time_budget:
+                        rec = {"algo": algo, "task": task, "ratio": ratio, "seed": seed,
+                               "status": "not run (time budget)"}
+                        res = _read_results(runs_dir / algo / f"{task}-r{ratio:g}-s{seed}")
+                        if res is not None and res.get("finished"):
+                            rec.update(_summary(res), status="done (cached)")
+                    else:
+                        rec = do_run(algo, args.preset, task, ratio, seed, runs_dir, datasets[task], extra,
+                                     args.timeout, args.dry_run)
+                    result["runs"].append(rec)
+                    result["cells"] = cells(result["runs"])
+                    C.write_json(prefix.with_suffix(".json"), result)
+    result["cells"] = cells(result["runs"])
+    result["loadavg_end"] = list(os.getloadavg())
+    result["wall_s"] = time.perf_counter() - t_start
+    C.write_json(prefix.with_suffix(".json"), result)
+    write_markdown(result, prefix.with_suffix(".md"))
+    if result["cells"]:
+        plot(result, prefix.with_suffix(".png"))
+    print(f"[scores] wrote {prefix.with_suffix('.json')}, .md" + (", .png" if result["cells"] else ""))
+    for c in result["cells"]:
+        print(f"  {c['algo']:11s} {c['task']} r={c['ratio']:g}: {c['mean']:.1f} +/- {c['std']:.1f} "
+              f"(n={c['n_seeds']}; paper {c['paper']})")
+    return result
+
+
+if __name__ == "__main__":
+    main()

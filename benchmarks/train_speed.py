@@ -1,0 +1,399 @@
+"""Training speed of LaMo and its baselines: steps/s, samples/s, peak memory and
+model FLOP/s as a fraction of the dense-matmul peak measured in the same run.
+
+Rows (``--rows``, comma-separated, default: all but ``lamo-smollm2-lm``):
+
+=================  ===========================================================================
+lamo-gpt2-lm       LaMo, GPT-2-small shape (random init: no GPT-2 weights offline; same FLOP),
+                   LoRA, MLP embeddings, language term lambda=0.1 on a [2, 1024] token batch
+lamo-gpt2          the same without the language term (lambda=0: no language forward at all)
+lamo-smollm2       LaMo on the pre-trained SmolLM2-135M (30 blocks, width 576), lambda=0
+lamo-smollm2-lm    the same with the language term (lambda=0.1, [2, 1024] tokens)
+dt-paper           the paper's DT: 3-layer width-128 GPT-2, full finetune, linear embeddings
+torchrl-dt         TorchRL's DecisionTransformer (DTActor, default DTConfig) + DTLoss (l2)
+=================  ===========================================================================
+
+Every row trains on the same synthetic batch (Hopper sizes: obs 11, act 3; B x K
+segments with some left padding). Data sampling is not timed (the segment sampler
+has its own benchmark in the datasets issue). A step = zero_grad, forward, backward,
+global grad-norm clip 0.25 and AdamW (lr 1e-4, wd 1e-5, eps 1e-6), as in the paper.
+
+Each row runs in its own subprocess (clean peak-RSS per row), measures the matmul
+peak right before its timed steps, and is reported also as a ratio to the reference
+row (``--reference``) of the same run. FLOP conventions: see ``benchmarks/_common.py``.
+
+    python benchmarks/train_speed.py                        # CPU, default rows, ~6-8 min
+    python benchmarks/train_speed.py --device cuda --steps 20 --warmup 3
+    python benchmarks/train_speed.py --tiny --steps 1 --in-process --out /tmp/t.json  # seconds
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import _common as C  # noqa: E402
+
+ALL_ROWS = ["lamo-gpt2-lm", "lamo-gpt2", "lamo-smollm2", "lamo-smollm2-lm", "dt-paper", "torchrl-dt"]
+DEFAULT_ROWS = ["lamo-gpt2-lm", "lamo-gpt2", "lamo-smollm2", "dt-paper", "torchrl-dt"]
+OBS_DIM, ACT_DIM = 11, 3  # Hopper
+
+
+# --------------------------------------------------------------------------- rows
+def _row_spec(name: str, tiny: bool) -> dict:
+    gpt2 = "gpt2-tiny" if tiny else "gpt2"
+    smol = "llama-tiny" if tiny else "smollm2-135m"
+    specs = {
+        "lamo-gpt2-lm": dict(kind="lamo", backbone=gpt2, pretrained=False, finetune="lora", mlp=True, lm=0.1),
+        "lamo-gpt2": dict(kind="lamo", backbone=gpt2, pretrained=False, finetune="lora", mlp=True, lm=0.0),
+        "lamo-smollm2": dict(kind="lamo", backbone=smol, pretrained=not tiny, finetune="lora", mlp=True, lm=0.0),
+        "lamo-smollm2-lm": dict(kind="lamo", backbone=smol, pretrained=not tiny, finetune="lora", mlp=True, lm=0.1),
+        "dt-paper": dict(kind="lamo", backbone="gpt2-tiny" if tiny else "dt-paper", pretrained=False,
+                         finetune="full", mlp=False, lm=0.0),
+        "torchrl-dt": dict(kind="torchrl-dt", lm=0.0),
+    }
+    if name not in specs:
+        raise SystemExit(f"unknown row {name!r}; known rows: {', '.join(ALL_ROWS)}")
+    return specs[name]
+
+
+def _synthetic_batch(B: int, K: int, device, seed: int = 0):
+    from tensordict import TensorDict
+
+    g = torch.Generator().manual_seed(seed)
+    mask = torch.ones(B, K, dtype=torch.bool)
+    # A few left-padded segments, as the sampler produces near episode starts.
+    for i in range(min(B, max(1, B // 8))):
+        mask[i, : int(torch.randint(1, K, (1,), generator=g))] = False
+    t0 = torch.randint(0, 900, (B, 1), generator=g)
+    td = TensorDict(
+        observation=torch.randn(B, K, OBS_DIM, generator=g),
+        action=torch.rand(B, K, ACT_DIM, generator=g) * 2 - 1,
+        return_to_go=torch.rand(B, K, 1, generator=g) * 3.6,
+        timestep=(t0 + torch.arange(K)).clamp_max(999),
+        mask=mask,
+        batch_size=[B, K],
+    )
+    return td.to(device)
+
+
+class _Row:
+    """A model + loss + optimiser with ``forward()`` (loss) and ``backward_step(loss)``."""
+
+    def __init__(self, name: str, args, device):
+        self.name = name
+        self.spec = spec = _row_spec(name, args.tiny)
+        self.device = device
+        t0 = time.perf_counter()
+        seed = 0
+        torch.manual_seed(seed)
+        if spec["kind"] == "lamo":
+            from torchrl_lamo import LaMoActor, LaMoLoss
+
+            self.actor = LaMoActor.from_pretrained(
+                spec["backbone"], obs_dim=OBS_DIM, act_dim=ACT_DIM, pretrained=spec["pretrained"],
+                finetune=spec["finetune"], mlp_embedding=spec["mlp"], seed=seed,
+            ).to(device)
+            self.loss = LaMoLoss(self.actor, lm_weight=spec["lm"])
+            bb = self.actor.backbone
+            lmcfg = bb.lm.config
+            self.vocab = lmcfg.vocab_size
+            max_pos = getattr(lmcfg, "n_positions", None) or getattr(lmcfg, "max_position_embeddings", 1024)
+            self.lm_len = min(args.lm_len, max_pos)
+            self.counter = C.ModelFlopCounter(self.actor)
+            n_heads = lmcfg.num_attention_heads
+            head_dim = getattr(lmcfg, "head_dim", None) or lmcfg.hidden_size // n_heads
+            self.counter.watch_decoder(bb.decoder, bb.num_layers, n_heads * head_dim)
+            self.params = self.actor.parameter_counts()
+            self.extra = {"backbone": spec["backbone"], "finetune": spec["finetune"], "mlp_embedding": spec["mlp"],
+                          "lm_weight": spec["lm"], "lm_batch": [args.lm_batch, self.lm_len] if spec["lm"] else None,
+                          "n_layers": bb.num_layers, "hidden": bb.hidden_size}
+            self.trainable = [p for p in self.actor.parameters() if p.requires_grad]
+            self.module = self.actor
+        else:
+            from tensordict.nn import TensorDictModule
+            from torchrl.modules import DecisionTransformer, DTActor
+            from torchrl.objectives import DTLoss
+
+            cfg = DecisionTransformer.DTConfig()
+            if args.tiny:
+                cfg.n_embd, cfg.n_layer, cfg.n_head, cfg.n_inner = 32, 1, 2, 64
+            net = DTActor(OBS_DIM, ACT_DIM, transformer_config=cfg).to(device)
+            self.actor = TensorDictModule(net, in_keys=["observation", "action", "return_to_go"],
+                                          out_keys=["action_pred"])
+            self.loss = DTLoss(self.actor, loss_function="l2")
+            self.loss.set_keys(action_pred="action_pred", action_target="action")
+            self.counter = C.ModelFlopCounter(self.actor)  # DTLoss keeps its actor unregistered
+            # the GPT2Model inside DTActor's DecisionTransformer
+            self.counter.watch_decoder(net.transformer.transformer, cfg.n_layer, cfg.n_embd)
+            n_params = sum(p.numel() for p in self.loss.parameters())
+            self.params = {"total": n_params, "trainable": n_params, "backbone_trainable": None}
+            self.extra = {"config": {k: getattr(cfg, k) for k in ("n_embd", "n_layer", "n_head", "n_inner", "activation")},
+                          "lm_weight": 0.0, "note": "no attention mask, learned positions over 3K tokens (TorchRL's design)"}
+            self.trainable = [p for p in self.loss.parameters() if p.requires_grad]
+            self.module = self.loss
+        self.build_s = time.perf_counter() - t0
+        self.opt = torch.optim.AdamW(self.trainable, lr=1e-4, weight_decay=1e-5, eps=1e-6)
+        self.batch = _synthetic_batch(args.batch, args.context, device)
+        self.autocast = device.type == "cuda" and not args.fp32
+        g = torch.Generator().manual_seed(1)
+        self.lm_ids = None
+        if spec["lm"]:
+            self.lm_ids = torch.randint(0, self.vocab, (args.lm_batch, self.lm_len), generator=g).to(device)
+        self.module.train()
+
+    def forward(self):
+        ctx = torch.autocast("cuda", dtype=torch.bfloat16) if self.autocast else _null()
+        with ctx:
+            if self.spec["kind"] == "lamo":
+                out = self.loss(self.batch, language_input_ids=self.lm_ids)
+                return out["loss_action"] + out["loss_language"]
+            return self.loss(self.batch)["loss"]
+
+    def backward_step(self, loss):
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(self.trainable, 0.25)
+        self.opt.step()
+        self.opt.zero_grad(set_to_none=True)
+
+    def step(self):
+        self.backward_step(self.forward())
+
+
+class _null:
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *a):
+        return False
+
+
+def run_row(name: str, args) -> dict:
+    device = torch.device(args.device)
+    if device.type == "cuda":
+        torch.backends.cuda.matmul.allow_tf32 = True
+        torch.backends.cudnn.allow_tf32 = True
+    mon = C.RSSMonitor() if device.type == "cpu" else None
+    row = _Row(name, args, device)
+    if mon:
+        mon.reset()
+    if device.type == "cuda":
+        torch.cuda.reset_peak_memory_stats(device)
+
+    # Warm-up step 1: model FLOP by hooks (forward only; backward outside the counter),
+    # executed FLOP by FlopCounterMode over the whole step.
+    def counted_step():
+        with row.counter.active():
+            loss = row.forward()
+        row.backward_step(loss)
+
+    t0 = time.perf_counter()
+    if args.no_flop_counter:
+        counted_step()
+        executed = None
+    else:
+        executed = C.executed_flops(counted_step)
+    C.sync(device)
+    first_step_s = time.perf_counter() - t0
+    model_flop = row.counter.summary()
+    row.counter.remove()
+    for _ in range(max(0, args.warmup - 1)):
+        row.step()
+    C.sync(device)
+
+    peak_before = C.matmul_peak(device, args.peak_size, args.peak_seconds)
+    load_before = os.getloadavg()
+    times, cpu_times = [], []
+    for _ in range(args.steps):
+        t0, c0 = time.perf_counter(), time.process_time()
+        row.step()
+        C.sync(device)
+        times.append(time.perf_counter() - t0)
+        cpu_times.append(time.process_time() - c0)
+    load_after = os.getloadavg()
+    peak_after = C.matmul_peak(device, args.peak_size, args.peak_seconds)
+
+    peak = max(peak_before["peak_flops"], peak_after["peak_flops"])
+    step_s = statistics.median(times)
+    B, K = args.batch, args.context
+    achieved = model_flop["total"] / step_s
+    out = {
+        "row": name,
+        "spec": row.extra,
+        "params": row.params,
+        "batch": B,
+        "context_len": K,
+        "tokens_per_step_rl": B * 3 * K,
+        "build_s": round(row.build_s, 3),
+        "first_step_s": first_step_s,
+        "step_times_s": times,
+        "step_s": step_s,
+        "steps_per_s": 1.0 / step_s,
+        "samples_per_s": B / step_s,
+        "model_flop_per_step": model_flop,
+        "executed_flop_per_step": executed,
+        "recompute_overhead": (executed / model_flop["total"] - 1.0) if executed else None,
+        "achieved_model_flops": achieved,
+        "matmul_peak_before": peak_before,
+        "matmul_peak_after": peak_after,
+        "matmul_peak_flops": peak,
+        "fraction_of_peak": achieved / peak,
+        "step_cpu_times_s": cpu_times,
+        "torch_threads": torch.get_num_threads(),
+        "loadavg_before": list(load_before),
+        "loadavg_after": list(load_after),
+    }
+    if device.type == "cpu":
+        cpu_step = statistics.median(cpu_times)
+        peak_cpu = max(peak_before["peak_flops_per_cpu_s"], peak_after["peak_flops_per_cpu_s"])
+        out["model_flop_per_cpu_s"] = model_flop["total"] / cpu_step
+        out["fraction_of_peak_cpu_time"] = out["model_flop_per_cpu_s"] / peak_cpu
+        out["cpu_share"] = cpu_step / (step_s * torch.get_num_threads())
+    if mon:
+        out["memory"] = mon.stop()
+        out["peak_memory_bytes"] = out["memory"]["rss_peak_bytes"]
+        out["memory_kind"] = "process RSS high-water (sampled every 20 ms, includes the model and torch runtime)"
+    else:
+        out["peak_memory_bytes"] = torch.cuda.max_memory_allocated(device)
+        out["memory_kind"] = "torch.cuda.max_memory_allocated after model build"
+    return out
+
+
+# --------------------------------------------------------------------------- driver
+def _worker_args(args, row: str) -> list[str]:
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--_worker", row, "--device", args.device,
+           "--steps", str(args.steps), "--warmup", str(args.warmup), "--batch", str(args.batch),
+           "--context", str(args.context), "--lm-batch", str(args.lm_batch), "--lm-len", str(args.lm_len),
+           "--peak-seconds", str(args.peak_seconds)]
+    if args.peak_size:
+        cmd += ["--peak-size", str(args.peak_size)]
+    for flag in ("tiny", "fp32", "no_flop_counter"):
+        if getattr(args, flag):
+            cmd.append("--" + flag.replace("_", "-"))
+    return cmd
+
+
+def write_markdown(result: dict, path: Path) -> None:
+    m = result["machine"]
+    lines = [
+        "# Training speed",
+        "",
+        f"- date: {m['date_utc']}; device: {m['device']} ({m.get('gpu') or m['cpu_model']}, {m['cpu_cores']} cores, "
+        f"{m['torch_threads']} torch threads)",
+        f"- versions: " + ", ".join(f"{k} {v}" for k, v in m["versions"].items()),
+        f"- command: `{result['command']}`",
+        f"- load average at start {m['loadavg_start']}, at end {result.get('loadavg_end')}",
+        f"- batch {result['args']['batch']} x K={result['args']['context']}; {result['args']['steps']} timed steps "
+        f"after {result['args']['warmup']} warm-up; reference row `{result['reference']}`",
+        "",
+        "| row | s/step | steps/s | samples/s | model FLOP/step | executed FLOP/step | model FLOP/s | matmul peak | % of peak | "
+        "% of peak (CPU-time adjusted) | time vs ref | peak mem (GiB) | trainable params |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in result["rows"]:
+        if "error" in r:
+            lines.append(f"| {r['row']} | failed: {r['error'][:80]} |" + " |" * 12)
+            continue
+        lines.append(
+            f"| {r['row']} | {r['step_s']:.4g} | {r['steps_per_s']:.3g} | {r['samples_per_s']:.3g} | "
+            f"{C.fmt_flops(r['model_flop_per_step']['total'])} | {C.fmt_flops(r['executed_flop_per_step'])} | "
+            f"{C.fmt_flops(r['achieved_model_flops'])} | {C.fmt_flops(r['matmul_peak_flops'])} | "
+            f"{100 * r['fraction_of_peak']:.1f}% | "
+            + (f"{100 * r['fraction_of_peak_cpu_time']:.1f}% (CPU share {100 * r['cpu_share']:.0f}%)"
+               if "fraction_of_peak_cpu_time" in r else "-")
+            + f" | {r.get('time_ratio_to_reference', float('nan')):.3g}x | "
+            f"{r['peak_memory_bytes'] / 2**30:.2f} | {r['params']['trainable']:,} |"
+        )
+    lines += ["", "FLOP conventions: `benchmarks/_common.py` docstring; model FLOP excludes activation-checkpoint "
+              "recomputation, executed FLOP (FlopCounterMode) includes it.", ""]
+    path.write_text("\n".join(lines))
+
+
+def main(argv=None) -> dict | None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--rows", default=",".join(DEFAULT_ROWS), help=f"comma list of {ALL_ROWS} or 'all'")
+    p.add_argument("--reference", default="lamo-gpt2", help="row the others are expressed against")
+    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    p.add_argument("--steps", type=int, default=2, help="timed steps per row")
+    p.add_argument("--warmup", type=int, default=1, help="untimed steps (the first one also counts FLOP)")
+    p.add_argument("--batch", type=int, default=64)
+    p.add_argument("--context", type=int, default=20)
+    p.add_argument("--lm-batch", type=int, default=2)
+    p.add_argument("--lm-len", type=int, default=1024)
+    p.add_argument("--peak-size", type=int, default=None, help="matmul size for the peak (2048 CPU / 8192 CUDA)")
+    p.add_argument("--peak-seconds", type=float, default=2.0)
+    p.add_argument("--fp32", action="store_true", help="no bf16 autocast on CUDA")
+    p.add_argument("--no-flop-counter", action="store_true", help="skip the FlopCounterMode cross-check")
+    p.add_argument("--tiny", action="store_true", help="tiny models (tests): gpt2-tiny / llama-tiny")
+    p.add_argument("--in-process", action="store_true", help="run rows in this process (memory less clean)")
+    p.add_argument("--out", default=None, help="JSON path (default benchmarks/results/train_speed_<device>.json)")
+    p.add_argument("--_worker", default=None, help=argparse.SUPPRESS)
+    args = p.parse_args(argv)
+
+    if args._worker:
+        res = run_row(args._worker, args)
+        print("@@RESULT@@" + json.dumps(res))
+        return None
+
+    device = torch.device(args.device)
+    rows = ALL_ROWS if args.rows == "all" else [r.strip() for r in args.rows.split(",") if r.strip()]
+    for r in rows:
+        _row_spec(r, args.tiny)
+    out_path = Path(args.out) if args.out else C.RESULTS / f"train_speed_{device.type}.json"
+    result = {
+        "benchmark": "train_speed",
+        "command": C.command_line(),
+        "args": vars(args),
+        "machine": C.machine_info(device),
+        "reference": args.reference,
+        "rows": [],
+    }
+    for name in rows:
+        print(f"[train_speed] {name} ...", flush=True)
+        t0 = time.perf_counter()
+        try:
+            if args.in_process:
+                res = run_row(name, args)
+            else:
+                proc = subprocess.run(_worker_args(args, name), capture_output=True, text=True,
+                                      env={**os.environ, "HF_HUB_OFFLINE": "1", "TOKENIZERS_PARALLELISM": "false"})
+                lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("@@RESULT@@")]
+                if proc.returncode != 0 or not lines:
+                    raise RuntimeError(f"worker exited {proc.returncode}: {proc.stderr.strip()[-2000:]}")
+                res = json.loads(lines[-1][len("@@RESULT@@"):])
+        except Exception as err:  # noqa: BLE001 - one failing row must not lose the others
+            res = {"row": name, "error": f"{type(err).__name__}: {err}"}
+            print(f"  FAILED: {res['error'][-500:]}", flush=True)
+        res["wall_s"] = time.perf_counter() - t0
+        result["rows"].append(res)
+        if "error" not in res:
+            print(f"  {res['step_s']:.3f} s/step, {res['samples_per_s']:.1f} samples/s, "
+                  f"{C.fmt_flops(res['model_flop_per_step']['total'])}FLOP/step, "
+                  f"{100 * res['fraction_of_peak']:.1f}% of {C.fmt_flops(res['matmul_peak_flops'])}FLOP/s"
+                  + (f" ({100 * res['fraction_of_peak_cpu_time']:.1f}% CPU-time adjusted)"
+                     if "fraction_of_peak_cpu_time" in res else ""), flush=True)
+        C.write_json(out_path, result)  # partial results survive an interruption
+    ref = next((r for r in result["rows"] if r["row"] == args.reference and "error" not in r), None)
+    for r in result["rows"]:
+        if ref is not None and "error" not in r:
+            r["time_ratio_to_reference"] = r["step_s"] / ref["step_s"]
+            r["samples_per_s_ratio_to_reference"] = r["samples_per_s"] / ref["samples_per_s"]
+            r["fraction_of_peak_ratio_to_reference"] = r["fraction_of_peak"] / ref["fraction_of_peak"]
+    result["loadavg_end"] = list(os.getloadavg())
+    C.write_json(out_path, result)
+    write_markdown(result, out_path.with_suffix(".md"))
+    print(f"[train_speed] wrote {out_path} and {out_path.with_suffix('.md')}")
+    return result
+
+
+if __name__ == "__main__":
+    main()
