@@ -104,7 +104,7 @@ class DTPolicy(torch.nn.Module):
 
 def main(argv=None) -> dict:
     cfg, preset, _ = parse_config(
-        Config, PRESETS, argv, description=__doc__.split("\n")[0], negative_flags={"overwrite": "--overwrite"},
+        Config, PRESETS, argv, description=__doc__.split("\n")[0],
         default_preset="cpu" if not torch.cuda.is_available() else "paper")
     t_start = time.perf_counter()
     device = resolve_device(cfg.device)

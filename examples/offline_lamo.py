@@ -102,8 +102,6 @@ PRESETS = {
 def main(argv=None) -> dict:
     cfg, preset, _ = parse_config(
         Config, PRESETS, argv, description=__doc__.split("\n")[0],
-        negative_flags={"pretrained": "--no-pretrained", "mlp_embedding": "--no-mlp-embedding",
-                        "overwrite": "--overwrite"},
         default_preset="cpu" if not torch.cuda.is_available() else "paper",
     )
     t_start = time.perf_counter()

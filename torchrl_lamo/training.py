@@ -519,18 +519,17 @@ def _flag(name: str) -> str:
 
 
 def parse_config(config_cls, presets: dict[str, dict], argv=None, *, description: str = "",
-                 negative_flags: dict[str, str] | None = None, default_preset: str | None = None,
+                 default_preset: str | None = None,
                  resume_overridable: tuple[str, ...] = ("device", "threads", "stop_after", "progress")):
     """Build ``config_cls`` from ``argv``: dataclass defaults < ``--preset`` < explicit flags.
 
-    Every field gets a ``--kebab-case`` flag (booleans: ``--field``/``--no-field``, or the
-    names in ``negative_flags``: {field: flag}). With ``--resume DIR`` the run's saved
+    Every field gets a ``--kebab-case`` flag (booleans that default to ``True``:
+    ``--field``/``--no-field``; those that default to ``False``: ``--field``). With ``--resume DIR`` the run's saved
     config is used and only ``resume_overridable`` fields may be passed.
     Returns ``(config, preset_name, explicit_field_names)``.
     """
     import argparse
 
-    negative_flags = negative_flags or {}
     fields = {f.name: f for f in dataclasses.fields(config_cls)}
     p = argparse.ArgumentParser(description=description, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     for name, f in fields.items():
@@ -539,12 +538,12 @@ def parse_config(config_cls, presets: dict[str, dict], argv=None, *, description
         default = f.default if f.default is not dataclasses.MISSING else None
         helptext = (f.metadata or {}).get("help", "")
         if f.type in (bool, "bool"):
-            if name in negative_flags:
-                p.add_argument(negative_flags[name], dest=name, action="store_const", const=False, default=None,
-                               help=f"{helptext} (sets {name}=False)")
-            else:
+            if default:  # --name / --no-name (e.g. --no-pretrained, --no-mlp-embedding)
                 p.add_argument(_flag(name), dest=name, action=argparse.BooleanOptionalAction, default=None,
-                               help=f"{helptext} (default {default})")
+                               help=f"{helptext} (default on)")
+            else:
+                p.add_argument(_flag(name), dest=name, action="store_const", const=True, default=None,
+                               help=helptext)
             continue
         p.add_argument(_flag(name), dest=name, type=_converter(f.type), default=None,
                        help=f"{helptext} (default {default!r})")
@@ -562,7 +561,8 @@ def parse_config(config_cls, presets: dict[str, dict], argv=None, *, description
                 "may be changed)."
             )
         saved = load_saved_config(resume)
-        values = {k: v for k, v in saved.items() if k in fields}
+        # Session options of the original invocation do not carry over.
+        values = {k: v for k, v in saved.items() if k in fields and k not in ("overwrite", "stop_after", "resume")}
         values.update(explicit)
         return config_cls(**values), saved.get("preset"), set(explicit)
     preset = args.preset or default_preset
