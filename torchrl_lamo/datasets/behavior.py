@@ -46,6 +46,7 @@ __all__ = [
     "BatchedPolicy",
     "evaluate_policy",
     "train_policy",
+    "export_closest_snapshot",
 ]
 
 POLICY_DIR = Path(__file__).resolve().parent / "policies"
@@ -233,7 +234,7 @@ def train_policy(
     lr: float = 3e-4,
     band: tuple[float, float] | None = None,
     num_threads: int = 1,
-    eval_every_near: int = 1000,
+    eval_every_near: int = 500,
     near_fraction: float = 0.8,
 ) -> dict:
     """Train (or resume training) a SAC behaviour policy until an evaluation lands
@@ -374,6 +375,7 @@ def train_policy(
                 near = ev["mean"] >= near_fraction * band[0]
                 state["next_eval"] = state["frames"] + (eval_every_near if near else eval_every)
                 state["evals"].append(ev)
+                _save_snapshot(net, workdir, state["frames"], save_file)
                 logw.writerow([state["frames"], state["updates"], round(state["wall_s"], 1), ev["mean"], ev["std"],
                                metrics.get("alpha"), metrics.get("loss_q"), metrics.get("loss_actor")])
                 logf.flush()
@@ -403,9 +405,66 @@ def train_policy(
     return result or {"frames": state["frames"], "done": False, "last_eval": state["evals"][-1] if state["evals"] else None}
 
 
-def _finish(task, net, state, ev, seed, out_dir, rets, save_file, band):
+def _save_snapshot(net, workdir: Path, frames: int, save_file) -> Path:
+    """Keep the actor of every evaluation (~280 KB each) in ``workdir/snapshots``."""
+    snap = workdir / "snapshots"
+    snap.mkdir(exist_ok=True)
+    path = snap / f"actor_{frames:08d}.safetensors"
+    tmp = path.with_name(path.name + ".tmp")
+    save_file({k: v.detach().contiguous().clone() for k, v in net.state_dict().items()}, str(tmp))
+    os.replace(tmp, path)
+    return path
+
+
+def export_closest_snapshot(task_name: str, workdir=None, out_dir=None, eval_episodes: int = 20,
+                            seed: int = 0, candidates: int = 5) -> dict:
+    """Fallback when training stepped over the band: re-evaluate the ``candidates``
+    snapshots whose logged evaluation was closest to the band centre (fresh
+    20-episode evaluations), and export the one closest to the band centre,
+    recording in its card that it was selected this way.
+    """
+    from safetensors.torch import save_file
+
+    task = get_task(task_name)
+    workdir = Path(workdir or Path("runs") / "behavior" / task.name)
+    out_dir = Path(out_dir) if out_dir is not None else POLICY_DIR
+    ck = torch.load(workdir / "checkpoint.pt", weights_only=False)
+    state = ck["state"]
+    band = task.medium_band
+    centre = 0.5 * (band[0] + band[1])
+    snaps = {int(p.stem.split("_")[1]): p for p in (workdir / "snapshots").glob("actor_*.safetensors")}
+    evals = [e for e in state["evals"] if e["frames"] in snaps]
+    if not evals:
+        raise FileNotFoundError(f"no actor snapshots in {workdir / 'snapshots'}")
+    evals.sort(key=lambda e: abs(e["mean"] - centre))
+    best = None
+    for e in evals[:candidates]:
+        pol = load_policy(task, snaps[e["frames"]])
+        rets = evaluate_policy(pol, task.env_id, eval_episodes, seed=30_000 + seed)
+        cand = (abs(rets.mean() - centre), e, pol, rets)
+        print(f"[export] snapshot {e['frames']}: logged {e['mean']:.1f}, re-evaluated {rets.mean():.1f} ± {rets.std():.1f}")
+        if best is None or cand[0] < best[0]:
+            best = cand
+    _, e, pol, rets = best
+    st = dict(state)
+    st["frames"] = e["frames"]
+    st["updates"] = max(0, e["frames"] - 5000)
+    st["wall_s"] = e["wall_s"]
+    info = _finish(task, pol.net, st, e, seed, out_dir, rets, save_file, band, eval_seed=30_000 + seed,
+                   note="closest snapshot to the band")
+    info["selection"] = (
+        f"training stepped over the band; snapshot at {e['frames']} steps chosen among the {candidates} "
+        "snapshots closest to the band centre by a fresh 20-episode evaluation (reset seeds 30000+)"
+    )
+    info["eval_history"] = state["evals"]
+    _atomic_json(info, out_dir / f"{task.name}-medium.json")
+    return info
+
+
+def _finish(task, net, state, ev, seed, out_dir, rets, save_file, band, eval_seed=None, note="in band"):
     from tqdm.auto import tqdm
 
+    eval_seed = 10_000 + seed if eval_seed is None else eval_seed
     out_dir.mkdir(parents=True, exist_ok=True)
     st = out_dir / f"{task.name}-medium.safetensors"
     card = out_dir / f"{task.name}-medium.json"
@@ -434,7 +493,7 @@ def _finish(task, net, state, ev, seed, out_dir, rets, save_file, band):
             "return_mean": float(rets.mean()),
             "return_std": float(rets.std()),
             "normalized_score": float(task.normalized_score(rets.mean())),
-            "reset_seeds": f"{10_000 + seed}..{10_000 + seed + len(rets) - 1}",
+            "reset_seeds": f"{eval_seed}..{eval_seed + len(rets) - 1}",
         },
         "eval_independent": {
             "episodes": int(len(fresh)),
@@ -449,5 +508,5 @@ def _finish(task, net, state, ev, seed, out_dir, rets, save_file, band):
         "versions": _versions(),
     }
     _atomic_json(info, card)
-    tqdm.write(f"[train-policy] {task.name}: in band {tuple(band)} -> wrote {st} and {card}")
+    tqdm.write(f"[train-policy] {task.name}: {note} {tuple(band)} -> wrote {st} and {card}")
     return info
