@@ -33,6 +33,8 @@ def main(argv=None) -> int:
     t.add_argument("--eval-every", type=int, default=2500)
     t.add_argument("--eval-episodes", type=int, default=20)
     t.add_argument("--threads", type=int, default=1)
+    t.add_argument("--export-closest", action="store_true",
+                   help="fallback: export the evaluated snapshot closest to the band instead of training")
 
     i = sub.add_parser("info", help="where a dataset resolves, its size, mean return and normalised score")
     i.add_argument("name")
@@ -55,6 +57,13 @@ def main(argv=None) -> int:
         elif args.cmd == "train-policy":
             from .behavior import train_policy
 
+            if args.export_closest:
+                from .behavior import export_closest_snapshot
+
+                res = export_closest_snapshot(args.task, workdir=args.workdir, out_dir=args.out_dir,
+                                              eval_episodes=args.eval_episodes, seed=args.seed)
+                print(json.dumps({k: v for k, v in res.items() if k != "eval_history"}, indent=2, default=str))
+                return 0
             res = train_policy(args.task, steps=args.steps, seed=args.seed, workdir=args.workdir,
                                out_dir=args.out_dir, eval_every=args.eval_every,
                                eval_episodes=args.eval_episodes, num_threads=args.threads)
