@@ -10,7 +10,10 @@ lamo-gpt2          the same without the language term (lambda=0: no language for
 lamo-smollm2       LaMo on the pre-trained SmolLM2-135M (30 blocks, width 576), lambda=0
 lamo-smollm2-lm    the same with the language term (lambda=0.1, [2, 1024] tokens)
 dt-paper           the paper's DT: 3-layer width-128 GPT-2, full finetune, linear embeddings
-torchrl-dt         TorchRL's DecisionTransformer (DTActor, default DTConfig) + DTLoss (l2)
+torchrl-dt         TorchRL's DTActor at its example's size (width 128, 3 blocks, 1 head, MLP 512,
+                   ReLU; TorchRL's sota-implementations config and ``examples/offline_dt.py``)
+                   in a ProbabilisticActor with a TanhDelta head, + DTLoss (l2)
+torchrl-dt-default the same at ``DecisionTransformer.DTConfig()``'s defaults (256, 4 blocks, 4 heads, 1024)
 =================  ===========================================================================
 
 Every row trains on the same synthetic batch (Hopper sizes: obs 11, act 3; B x K
@@ -43,7 +46,8 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _common as C  # noqa: E402
 
-ALL_ROWS = ["lamo-gpt2-lm", "lamo-gpt2", "lamo-smollm2", "lamo-smollm2-lm", "dt-paper", "torchrl-dt"]
+ALL_ROWS = ["lamo-gpt2-lm", "lamo-gpt2", "lamo-smollm2", "lamo-smollm2-lm", "dt-paper", "torchrl-dt",
+            "torchrl-dt-default"]
 DEFAULT_ROWS = ["lamo-gpt2-lm", "lamo-gpt2", "lamo-smollm2", "dt-paper", "torchrl-dt"]
 OBS_DIM, ACT_DIM = 11, 3  # Hopper
 
@@ -59,7 +63,8 @@ def _row_spec(name: str, tiny: bool) -> dict:
         "lamo-smollm2-lm": dict(kind="lamo", backbone=smol, pretrained=not tiny, finetune="lora", mlp=True, lm=0.1),
         "dt-paper": dict(kind="lamo", backbone="gpt2-tiny" if tiny else "dt-paper", pretrained=False,
                          finetune="full", mlp=False, lm=0.0),
-        "torchrl-dt": dict(kind="torchrl-dt", lm=0.0),
+        "torchrl-dt": dict(kind="torchrl-dt", lm=0.0, size="example"),
+        "torchrl-dt-default": dict(kind="torchrl-dt", lm=0.0, size="default"),
     }
     if name not in specs:
         raise SystemExit(f"unknown row {name!r}; known rows: {', '.join(ALL_ROWS)}")
@@ -121,15 +126,22 @@ class _Row:
             self.module = self.actor
         else:
             from tensordict.nn import TensorDictModule
-            from torchrl.modules import DecisionTransformer, DTActor
+            from torchrl.data import Bounded
+            from torchrl.modules import DecisionTransformer, DTActor, ProbabilisticActor, TanhDelta
             from torchrl.objectives import DTLoss
 
             cfg = DecisionTransformer.DTConfig()
+            if spec["size"] == "example":
+                cfg.n_embd, cfg.n_layer, cfg.n_head, cfg.n_inner = 128, 3, 1, 512
             if args.tiny:
                 cfg.n_embd, cfg.n_layer, cfg.n_head, cfg.n_inner = 32, 1, 2, 64
             net = DTActor(OBS_DIM, ACT_DIM, transformer_config=cfg).to(device)
-            self.actor = TensorDictModule(net, in_keys=["observation", "action", "return_to_go"],
-                                          out_keys=["action_pred"])
+            box = Bounded(low=-torch.ones(ACT_DIM), high=torch.ones(ACT_DIM), shape=(ACT_DIM,))
+            self.actor = ProbabilisticActor(
+                TensorDictModule(net, in_keys=["observation", "action", "return_to_go"], out_keys=["param"]),
+                in_keys=["param"], out_keys=["action_pred"], spec=box, distribution_class=TanhDelta,
+                distribution_kwargs={"low": box.space.low, "high": box.space.high}, return_log_prob=False,
+                cache_dist=False).to(device)
             self.loss = DTLoss(self.actor, loss_function="l2")
             self.loss.set_keys(action_pred="action_pred", action_target="action")
             self.counter = C.ModelFlopCounter(self.actor)  # DTLoss keeps its actor unregistered
