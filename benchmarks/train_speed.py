@@ -191,6 +191,8 @@ class _null:
 
 def run_row(name: str, args) -> dict:
     device = torch.device(args.device)
+    if args.threads:
+        torch.set_num_threads(args.threads)
     if device.type == "cuda":
         torch.backends.cuda.matmul.allow_tf32 = True
         torch.backends.cudnn.allow_tf32 = True
@@ -288,6 +290,8 @@ def _worker_args(args, row: str) -> list[str]:
            "--peak-seconds", str(args.peak_seconds)]
     if args.peak_size:
         cmd += ["--peak-size", str(args.peak_size)]
+    if args.threads:
+        cmd += ["--threads", str(args.threads)]
     for flag in ("tiny", "fp32", "no_flop_counter"):
         if getattr(args, flag):
             cmd.append("--" + flag.replace("_", "-"))
@@ -344,6 +348,8 @@ def main(argv=None) -> dict | None:
     p.add_argument("--peak-size", type=int, default=None, help="matmul size for the peak (2048 CPU / 8192 CUDA)")
     p.add_argument("--peak-seconds", type=float, default=2.0)
     p.add_argument("--fp32", action="store_true", help="no bf16 autocast on CUDA")
+    p.add_argument("--threads", type=int, default=None,
+                   help="torch CPU threads per row (default: torch's); 1 gives a contention-free per-core figure")
     p.add_argument("--no-flop-counter", action="store_true", help="skip the FlopCounterMode cross-check")
     p.add_argument("--tiny", action="store_true", help="tiny models (tests): gpt2-tiny / llama-tiny")
     p.add_argument("--in-process", action="store_true", help="run rows in this process (memory less clean)")
