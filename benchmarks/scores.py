@@ -202,7 +202,11 @@ def _summary(res: dict) -> dict:
 
 
 # --------------------------------------------------------------------------- tables
-def cells(runs: list[dict]) -> list[dict]:
+def cells(runs: list[dict], paper_ratio: dict | None = None) -> list[dict]:
+    """Mean/std per (algo, task, ratio); ``paper_ratio`` maps our ratio to the paper's
+    column (e.g. {0.2: 0.01}: a fifth of a 50k-transition dataset holds as many
+    transitions as 1% of D4RL's 1M)."""
+    paper_ratio = paper_ratio or {}
     groups: dict = {}
     for r in runs:
         if r.get("score") is None:
@@ -213,8 +217,9 @@ def cells(runs: list[dict]) -> list[dict]:
         n = len(scores)
         mean = sum(scores) / n
         std = math.sqrt(sum((s - mean) ** 2 for s in scores) / n) if n > 1 else 0.0
-        paper = PAPER.get((task, ratio), {}).get(ALGOS[algo]["paper"])
-        out.append({"algo": algo, "task": task, "ratio": ratio, "n_seeds": n, "scores": scores,
+        pr = float(paper_ratio.get(ratio, ratio))
+        paper = PAPER.get((task, pr), {}).get(ALGOS[algo]["paper"])
+        out.append({"algo": algo, "task": task, "ratio": ratio, "paper_ratio": pr, "n_seeds": n, "scores": scores,
                     "mean": mean, "std": std, "paper": paper, "paper_column": ALGOS[algo]["paper"]})
     return out
 
@@ -239,7 +244,8 @@ def write_markdown(result: dict, path: Path) -> None:
         "|---|---|---|---|---|---|",
     ]
     for c in result["cells"]:
-        paper = f"{c['paper']:.1f} ({c['paper_column']})" if c["paper"] is not None else "-"
+        paper = f"{c['paper']:.1f} ({c['paper_column']}" + (
+            f", ratio {c['paper_ratio']:g})" if c["paper_ratio"] != c["ratio"] else ")") if c["paper"] is not None else "-"
         lines.append(f"| {c['task']} | {c['ratio']:g} | {ALGOS[c['algo']]['label']} | {c['mean']:.1f} +/- "
                      f"{c['std']:.1f} | {c['n_seeds']} | {paper} |")
     missing = [r for r in result["runs"] if not str(r["status"]).startswith("done")]
@@ -284,7 +290,9 @@ def plot(result: dict, path: Path) -> None:
         ax.scatter(px, py, marker="_", s=400, color="black", zorder=3,
                    label="paper" if j == 0 else None)
     ax.set_xticks(range(len(groups)))
-    ax.set_xticklabels([f"{t}\nratio {r:g}" for t, r in groups])
+    pr = {(c["task"], c["ratio"]): c.get("paper_ratio", c["ratio"]) for c in cs}
+    ax.set_xticklabels([f"{t}\nratio {r:g}" + (f" (paper {pr[(t, r)]:g})" if pr[(t, r)] != r else "")
+                        for t, r in groups])
     ax.set_ylabel("D4RL-normalised score")
     ax.set_title(f"LaMo vs DT vs BC ({result['preset']} preset; black: paper)")
     ax.axhline(0, color="grey", lw=0.5)
@@ -307,6 +315,9 @@ def main(argv=None) -> dict:
     p.add_argument("--out-prefix", default=None, help="output prefix (default benchmarks/results/scores[_<preset>])")
     p.add_argument("--timeout", type=float, default=None, help="seconds per run before it is killed")
     p.add_argument("--time-budget", type=float, default=None, help="start no new run after this many seconds")
+    p.add_argument("--paper-ratio", default="",
+                   help="compare our ratio with another paper column, e.g. '0.2=0.01' (same number of transitions "
+                        "when our dataset has 50k and D4RL's 1M)")
     p.add_argument("--dry-run", action="store_true", help="print the commands only")
     args = p.parse_args(argv)
 
@@ -321,6 +332,7 @@ def main(argv=None) -> dict:
     prefix = Path(args.out_prefix) if args.out_prefix else (
         C.RESULTS / ("scores" if args.preset == "cpu" else f"scores_{args.preset}"))
     extra = shlex.split(args.extra)
+    paper_ratio = {float(a): float(b) for a, b in (kv.split("=") for kv in args.paper_ratio.split(",") if kv)}
 
     import torch
 
@@ -350,9 +362,9 @@ def main(argv=None) -> dict:
                         rec = do_run(algo, args.preset, task, ratio, seed, runs_dir, datasets[task], extra,
                                      args.timeout, args.dry_run)
                     result["runs"].append(rec)
-                    result["cells"] = cells(result["runs"])
+                    result["cells"] = cells(result["runs"], paper_ratio)
                     C.write_json(prefix.with_suffix(".json"), result)
-    result["cells"] = cells(result["runs"])
+    result["cells"] = cells(result["runs"], paper_ratio)
     result["loadavg_end"] = list(os.getloadavg())
     result["wall_s"] = time.perf_counter() - t_start
     C.write_json(prefix.with_suffix(".json"), result)
