@@ -51,21 +51,22 @@ class _TimedPredict:
     def __init__(self, actor, device):
         self.actor, self.device = actor, device
         self.inner = actor.predict
-        self.seconds, self.calls, self.rows = 0.0, 0, 0
+        self.seconds, self.cpu_seconds, self.calls, self.rows = 0.0, 0.0, 0, 0
         actor.predict = self
 
     def __call__(self, *args, **kwargs):
         C.sync(self.device)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         out = self.inner(*args, **kwargs)
         C.sync(self.device)
         self.seconds += time.perf_counter() - t0
+        self.cpu_seconds += time.process_time() - c0
         self.calls += 1
         self.rows += int(np.prod(args[1].shape[:-2])) if len(args) > 1 else 0
         return out
 
     def reset(self):
-        self.seconds, self.calls, self.rows = 0.0, 0, 0
+        self.seconds, self.cpu_seconds, self.calls, self.rows = 0.0, 0.0, 0, 0
 
     def restore(self):
         self.actor.predict = self.inner
@@ -184,14 +185,14 @@ def main(argv=None) -> dict:
     t0 = time.perf_counter()
     res = ev.evaluate(actor, round_index=0, seeds=seeds)
     batched_wall = time.perf_counter() - t0
-    b_calls, b_actor_s = timer.calls, timer.seconds
+    b_calls, b_actor_s, b_actor_cpu = timer.calls, timer.seconds, timer.cpu_seconds
     lengths = [e["length"] for r in res for e in r["episodes"]]
     returns = [e["return"] for r in res for e in r["episodes"]]
     env_steps = int(sum(lengths))
     ev.close()
     batched = {
         "n_envs": n_envs, "wall_s": batched_wall, "env_steps": env_steps, "actor_calls": b_calls,
-        "actor_s": b_actor_s, "env_and_overhead_s": batched_wall - b_actor_s,
+        "actor_s": b_actor_s, "actor_cpu_s": b_actor_cpu, "env_and_overhead_s": batched_wall - b_actor_s,
         "env_steps_per_s": env_steps / batched_wall,
         "batch_utilisation": env_steps / max(1, b_calls * n_envs),
         "model_flop": b_calls * flop_batched,
@@ -228,6 +229,7 @@ def main(argv=None) -> dict:
     seq = {
         "episodes_run": len(order), "episodes_in_round": n_envs, "extrapolated": extrapolated,
         "wall_s": seq_wall, "env_steps": seq_steps, "actor_calls": timer.calls, "actor_s": timer.seconds,
+        "actor_cpu_s": timer.cpu_seconds,
         "env_steps_per_s": seq_rate,
         "round_wall_s_estimate": env_steps / seq_rate,
         "model_flops_wall": timer.calls * flop_one / seq_wall,
@@ -240,9 +242,16 @@ def main(argv=None) -> dict:
     }
     peak_after = C.matmul_peak(device, args.peak_size, args.peak_seconds)
     peak = max(peak_before["peak_flops"], peak_after["peak_flops"])
-    for d in (batched, seq):
+    peak_cpu = max(peak_before["peak_flops_per_cpu_s"], peak_after["peak_flops_per_cpu_s"])
+    for d, per_call in ((batched, flop_batched), (seq, flop_one)):
         d["fraction_of_peak_wall"] = d["model_flops_wall"] / peak
         d["fraction_of_peak_actor"] = d["model_flops_actor"] / peak
+        if cpu:  # contention-adjusted: FLOP per CPU-second of the actor calls vs the matmul's
+            d["fraction_of_peak_actor_cpu_time"] = d["actor_calls"] * per_call / max(d["actor_cpu_s"], 1e-9) / peak_cpu
+    if cpu:
+        # the same ratio in CPU time: what the speedup would be if both modes got the same core share
+        result["speedup_cpu_time_actor"] = ((batched["actor_calls"] * flop_batched / max(batched["actor_cpu_s"], 1e-9))
+                                            / (seq["actor_calls"] * flop_one / max(seq["actor_cpu_s"], 1e-9)))
     result.update(
         batched=batched, sequential=seq, matmul_peak_before=peak_before, matmul_peak_after=peak_after,
         matmul_peak_flops=peak, speedup=batched["env_steps_per_s"] / seq_rate,
@@ -275,15 +284,16 @@ def write_markdown(r: dict, path: Path) -> None:
         f"cap {r['max_steps']} steps; {r['note']}",
         "",
         "| mode | env steps | wall (s) | env steps/s | actor calls | ms/call | actor share of wall | "
-        "model FLOP/s (actor) | % of peak (actor) | % of peak (wall) |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "model FLOP/s (actor) | % of peak (actor) | % of peak (wall) | % of peak (actor, CPU-time adjusted) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name, d in (("batched (ours)", b), ("sequential batch 1 (reference)", s)):
         lines.append(
             f"| {name} | {d['env_steps']} | {d['wall_s']:.2f} | {d['env_steps_per_s']:.2f} | {d['actor_calls']} | "
             f"{1000 * d['actor_s'] / max(1, d['actor_calls']):.1f} | {100 * d['actor_s'] / d['wall_s']:.0f}% | "
             f"{C.fmt_flops(d['model_flops_actor'])} | {100 * d['fraction_of_peak_actor']:.1f}% | "
-            f"{100 * d['fraction_of_peak_wall']:.1f}% |"
+            f"{100 * d['fraction_of_peak_wall']:.1f}% | "
+            + (f"{100 * d['fraction_of_peak_actor_cpu_time']:.1f}% |" if "fraction_of_peak_actor_cpu_time" in d else "- |")
         )
     lines += [
         "",
@@ -294,6 +304,9 @@ def write_markdown(r: dict, path: Path) -> None:
         f"lengths equal: {s['lengths_equal_batched']}.",
         "",
     ]
+    if "speedup_cpu_time_actor" in r:
+        lines += [f"Actor throughput ratio in FLOP per CPU-second (contention-adjusted): "
+                  f"{r['speedup_cpu_time_actor']:.2f}x.", ""]
     path.write_text("\n".join(lines))
 
 
