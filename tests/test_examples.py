@@ -172,3 +172,30 @@ def test_ctrl_c_saves_checkpoint(tmp_path):
     torch.testing.assert_close(weights["weight"], model.weight.detach())
     with pytest.raises(RunExistsError, match="--resume"):
         RunDir(tmp_path / "r")
+
+
+def test_interrupted_evaluation_is_redone_on_resume(tmp_path):
+    model = torch.nn.Linear(3, 1)
+    x = torch.randn(8, 3)
+    calls = []
+
+    def evaluate_fn(step, round_index):
+        calls.append(step)
+        if len(calls) == 1:
+            raise KeyboardInterrupt  # Ctrl-C during the step-5 evaluation
+        return [{"target_return": 1.0, "normalized_score": float(step), "mean_return": 0.0, "std_return": 0.0,
+                 "episodes": []}]
+
+    def run_once(resume):
+        opt = make_optimizer(model.parameters(), 1e-2, 0.0)
+        return train(run=RunDir(tmp_path / "r", resume=resume), model=model, optimizer=opt,
+                     scheduler=warmup_constant(opt, 1), loss_fn=lambda s: {"loss_action": model(x).pow(2).mean()},
+                     evaluate_fn=evaluate_fn, trainable_state=model.state_dict,
+                     load_trainable_state=model.load_state_dict, extra_state=dict, load_extra_state=lambda s: None,
+                     results_header=lambda: {"config": {}}, steps=10, eval_every=5, batch_size=8, progress=False)
+
+    first = run_once(False)
+    assert first["finished"] is False and first["train"]["steps"] == 5 and first["evals"] == []
+    second = run_once(True)
+    assert second["finished"] and [e["step"] for e in second["evals"]] == [5, 10] and calls == [5, 5, 10]
+    assert second["score"] == 10.0

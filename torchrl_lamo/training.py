@@ -448,18 +448,50 @@ def train(
             st.evals.append({"step": st.step, **r})
         return max(r["normalized_score"] for r in rows)
 
+    # SIGTERM (e.g. `timeout`, a scheduler) is handled like Ctrl-C: checkpoint, then stop.
+    import signal
+
+    def _on_sigterm(signum, frame):
+        raise KeyboardInterrupt
+
+    try:
+        old_sigterm = signal.signal(signal.SIGTERM, _on_sigterm)
+    except ValueError:  # not in the main thread
+        old_sigterm = None
     model.train()
     bar = tqdm(total=steps, initial=st.step, desc=name, disable=not progress, dynamic_ncols=True)
     last_score = max((e["normalized_score"] for e in st.evals if e["step"] == st.step), default=None)
     session_steps = 0
     interrupted = False
-    seg_start = time.perf_counter()
     t_rate, s_rate = time.perf_counter(), st.step
+
+    def is_eval_step(step: int) -> bool:
+        return step > 0 and (step == steps or bool(eval_every and step % eval_every == 0))
+
+    def eval_pending() -> bool:
+        return is_eval_step(st.step) and not any(e["step"] == st.step for e in st.evals)
+
+    def evaluate_and_save():
+        nonlocal last_score
+        t_eval = time.perf_counter()
+        last_score = do_eval()  # rows are appended only once the whole round is done
+        st.eval_time_s += time.perf_counter() - t_eval
+        bar.set_postfix(loss=f"{st.train_log[-1]['loss_action']:.4f}" if st.train_log else "-",
+                        score=f"{last_score:.1f}")
+        save()
+        plot_curve(results(False), run.path / CURVE)
+
     try:
-        while st.step < steps:
+        while True:
+            # An evaluation interrupted (Ctrl-C) or not yet run at this step happens first.
+            if eval_pending():
+                evaluate_and_save()
+            if st.step >= steps:
+                break
             if stop_after is not None and session_steps >= stop_after:
                 interrupted = True
                 break
+            t0 = time.perf_counter()
             with torch.autocast("cuda", dtype=torch.bfloat16, enabled=autocast):
                 out = loss_fn(st.step)
             total = sum(v for k, v in out.items() if k.startswith("loss_"))
@@ -471,6 +503,7 @@ def train(
             scheduler.step()
             st.step += 1
             st.samples += batch_size
+            st.wall_time_s += time.perf_counter() - t0
             session_steps += 1
             if st.step % log_every == 0 or st.step == steps:
                 row = {"step": st.step, "lr": scheduler.get_last_lr()[0]}
@@ -485,28 +518,19 @@ def train(
                     score="-" if last_score is None else f"{last_score:.1f}",
                 )
             bar.update(1)
-            is_eval = (eval_every and st.step % eval_every == 0) or st.step == steps
-            if is_eval or st.step % checkpoint_every == 0:
-                st.wall_time_s += time.perf_counter() - seg_start
-                if is_eval:
-                    t_eval = time.perf_counter()
-                    last_score = do_eval()
-                    st.eval_time_s += time.perf_counter() - t_eval
-                    bar.set_postfix(loss=f"{float(out.get('loss_action', total).detach()):.4f}", score=f"{last_score:.1f}")
+            if not is_eval_step(st.step) and st.step % checkpoint_every == 0:
                 save()
-                if is_eval and st.step < steps:
-                    plot_curve(results(False), run.path / CURVE)
-                seg_start = time.perf_counter()
     except KeyboardInterrupt:
         interrupted = True
     finally:
         bar.close()
-    st.wall_time_s += time.perf_counter() - seg_start
+        if old_sigterm is not None:
+            signal.signal(signal.SIGTERM, old_sigterm)
     if interrupted:
         save()
         print(f"[{name}] stopped at step {st.step}/{steps}; checkpoint saved. Continue with --resume {run.path}")
         return results(finished=False)
-    # The last step is always an evaluation step, so the checkpoint is current.
+    # The last step is always an evaluation step (saved above), so the checkpoint is current.
     res = results(finished=True)
     run.write_results(res)
     plot_curve(res, run.path / CURVE)
