@@ -128,6 +128,21 @@ def _read_results(run_dir: Path) -> dict | None:
         return None
 
 
+def _wait_for_dataset(name: str, wait_s: float) -> None:
+    from torchrl_lamo.datasets import DatasetNotFoundError, resolve_dataset
+
+    t_end = time.time() + wait_s
+    while True:
+        try:
+            resolved = resolve_dataset(name, allow_download=False)
+            print(f"[scores] dataset {name}: {resolved.path}", flush=True)
+            return
+        except DatasetNotFoundError as err:
+            if time.time() > t_end:
+                raise SystemExit(f"[scores] {err}\n(or pass --allow-generate to let each run generate it)") from None
+            time.sleep(15)
+
+
 def _has_checkpoint(run_dir: Path) -> bool:
     try:
         from torchrl_lamo.training import STATE, WEIGHTS
@@ -318,6 +333,10 @@ def main(argv=None) -> dict:
     p.add_argument("--paper-ratio", default="",
                    help="compare our ratio with another paper column, e.g. '0.2=0.01' (same number of transitions "
                         "when our dataset has 50k and D4RL's 1M)")
+    p.add_argument("--allow-generate", action="store_true",
+                   help="let a run generate a missing dataset (off: the shared dataset must exist, so a grid never "
+                        "writes a small stand-in over a dataset someone else is generating)")
+    p.add_argument("--wait-data", type=float, default=0, help="seconds to wait for a missing dataset")
     p.add_argument("--dry-run", action="store_true", help="print the commands only")
     args = p.parse_args(argv)
 
@@ -348,6 +367,10 @@ def main(argv=None) -> dict:
             datasets[task] = str(make_smoke_dataset(runs_dir / "data", task))
         else:
             datasets[task] = None
+            if not args.allow_generate:
+                extra = [*extra, "--generate-transitions", "0"]
+                if not args.dry_run:
+                    _wait_for_dataset(f"{task}-medium", args.wait_data)
     for seed in seeds:
         for task in tasks:
             for ratio in ratios:

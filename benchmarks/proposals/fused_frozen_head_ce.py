@@ -97,19 +97,25 @@ def time_head(n=2046, d=768, V=50257, reps=2) -> dict:
     y = torch.randint(0, V, (n,))
     out = {}
     for name, fn in (("current_checkpointed", _current_ce_sum), ("fused_frozen_head", fused_ce_sum)):
-        best = float("inf")
+        best = best_cpu = float("inf")
         for _ in range(reps):
             h = torch.randn(n, d, requires_grad=True)
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             fn(head, h, y).backward()
             best = min(best, time.perf_counter() - t0)
+            best_cpu = min(best_cpu, time.process_time() - c0)
         out[name] = best
+        out[name + "_cpu_s"] = best_cpu
     out["head_matmul_gflop"] = 2 * n * d * V / 1e9
-    out["saved_fraction"] = 1 - out["fused_frozen_head"] / out["current_checkpointed"]
+    out["saved_fraction_wall"] = 1 - out["fused_frozen_head"] / out["current_checkpointed"]
+    out["saved_fraction_cpu"] = 1 - out["fused_frozen_head_cpu_s"] / out["current_checkpointed_cpu_s"]
+    out["torch_threads"] = torch.get_num_threads()
     return out
 
 
 if __name__ == "__main__":
+    if "--threads" in sys.argv:
+        torch.set_num_threads(int(sys.argv[sys.argv.index("--threads") + 1]))
     print("max |grad diff| vs current:", check_equal())
     if "--no-time" not in sys.argv:
         print(time_head())
