@@ -71,8 +71,12 @@ _KNOWN_CONFIGS = {
 
 # Random-only architectures: small models for tests and the paper's DT baseline.
 _RANDOM_ONLY = {
-    # The original Decision Transformer's GPT-2: 3 layers, width 128, 1 head.
-    "dt-paper": lambda: _gpt2_config(n_embd=128, n_layer=3, n_head=1, n_positions=1024),
+    # The original Decision Transformer's GPT-2: 3 layers, width 128, 1 head. A DT
+    # never reads tokens, so a small vocabulary keeps 6.4M unused embedding weights
+    # out of its trainable-parameter count.
+    "dt-paper": lambda: _gpt2_config(
+        n_embd=128, n_layer=3, n_head=1, n_positions=1024, vocab_size=256, bos_token_id=0, eos_token_id=0
+    ),
     "gpt2-tiny": lambda: _gpt2_config(
         n_embd=64, n_layer=2, n_head=4, vocab_size=1024, n_positions=256, bos_token_id=0, eos_token_id=0
     ),
