@@ -137,6 +137,15 @@ def evaluate_policy(
     Episode ``i`` is reset with seed ``seed + i``; action noise uses a torch
     generator seeded with ``seed``.
     """
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # small batched forwards: avoid thread-pool stalls on busy cores
+    try:
+        return _evaluate(policy, env_id, num_episodes, seed, max_steps)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _evaluate(policy, env_id, num_episodes, seed, max_steps):
     envs = [_make_gym_env(env_id) for _ in range(num_episodes)]
     gen = torch.Generator().manual_seed(seed)
     obs = np.stack([e.reset(seed=seed + i)[0] for i, e in enumerate(envs)])
@@ -236,13 +245,15 @@ def train_policy(
     num_threads: int = 1,
     eval_every_near: int = 500,
     near_fraction: float = 0.8,
+    confirm_episodes: int = 50,
 ) -> dict:
     """Train (or resume training) a SAC behaviour policy until an evaluation lands
     in the medium band or ``steps`` environment steps are done.
 
     Evaluations run every ``eval_every`` steps, and every ``eval_every_near`` steps
     once the last evaluation reached ``near_fraction`` of the band's lower edge, so
-    a fast-improving policy is not stepped over the (narrow) band.
+    a fast-improving policy is not stepped over the (narrow) band. An evaluation in
+    the band is confirmed by ``confirm_episodes`` fresh episodes before stopping.
 
     Returns a summary dict; on success the actor (safetensors) and card (JSON) are
     written to ``out_dir`` (default: the package's ``policies/`` folder).
@@ -380,7 +391,16 @@ def train_policy(
                                metrics.get("alpha"), metrics.get("loss_q"), metrics.get("loss_actor")])
                 logf.flush()
                 tqdm.write(f"[train-policy] {task.name} frames={state['frames']} eval {ev['mean']:.1f} ± {ev['std']:.1f}")
+                confirmed = False
                 if band[0] <= ev["mean"] <= band[1]:
+                    # 20 episodes of a high-variance policy are noisy (Hopper: std ~800, so the
+                    # standard error is ~180): confirm on fresh seeds before stopping
+                    conf = evaluate_policy(BatchedPolicy(net), task.env_id, confirm_episodes,
+                                           seed=40_000 + seed + state["frames"])
+                    ev["confirm_mean"], ev["confirm_episodes"] = float(conf.mean()), int(confirm_episodes)
+                    tqdm.write(f"[train-policy] confirmation ({confirm_episodes} episodes): {conf.mean():.1f}")
+                    confirmed = band[0] <= conf.mean() <= band[1]
+                if confirmed:
                     result = _finish(task, net, state, ev, seed, out_dir, rets, save_file, band)
                     state["done"] = True
                     state["result"] = result
@@ -417,11 +437,12 @@ def _save_snapshot(net, workdir: Path, frames: int, save_file) -> Path:
 
 
 def export_closest_snapshot(task_name: str, workdir=None, out_dir=None, eval_episodes: int = 20,
-                            seed: int = 0, candidates: int = 5) -> dict:
-    """Fallback when training stepped over the band: re-evaluate the ``candidates``
-    snapshots whose logged evaluation was closest to the band centre (fresh
-    20-episode evaluations), and export the one closest to the band centre,
-    recording in its card that it was selected this way.
+                            seed: int = 0, screen_episodes: int = 50, window: float = 600.0) -> dict:
+    """Fallback when training stepped over the band (or a noisy evaluation stopped it
+    early): evaluate every actor snapshot whose logged 20-episode mean lies within
+    ``window`` of the band centre on ``screen_episodes`` fresh episodes, and export
+    the one whose screened mean is closest to the centre. Its card records the
+    selection, the screen and a fresh ``eval_episodes`` evaluation.
     """
     from safetensors.torch import save_file
 
@@ -433,29 +454,34 @@ def export_closest_snapshot(task_name: str, workdir=None, out_dir=None, eval_epi
     band = task.medium_band
     centre = 0.5 * (band[0] + band[1])
     snaps = {int(p.stem.split("_")[1]): p for p in (workdir / "snapshots").glob("actor_*.safetensors")}
-    evals = [e for e in state["evals"] if e["frames"] in snaps]
+    evals = [e for e in state["evals"] if e["frames"] in snaps and abs(e["mean"] - centre) <= window]
     if not evals:
-        raise FileNotFoundError(f"no actor snapshots in {workdir / 'snapshots'}")
-    evals.sort(key=lambda e: abs(e["mean"] - centre))
-    best = None
-    for e in evals[:candidates]:
+        raise FileNotFoundError(f"no actor snapshot in {workdir / 'snapshots'} with a logged mean within "
+                                f"{window} of {centre}")
+    screened = []
+    for e in sorted(evals, key=lambda e: e["frames"]):
         pol = load_policy(task, snaps[e["frames"]])
-        rets = evaluate_policy(pol, task.env_id, eval_episodes, seed=30_000 + seed)
-        cand = (abs(rets.mean() - centre), e, pol, rets)
-        print(f"[export] snapshot {e['frames']}: logged {e['mean']:.1f}, re-evaluated {rets.mean():.1f} ± {rets.std():.1f}")
-        if best is None or cand[0] < best[0]:
-            best = cand
-    _, e, pol, rets = best
+        r = evaluate_policy(pol, task.env_id, screen_episodes, seed=50_000 + seed)
+        screened.append({"frames": e["frames"], "logged_mean": e["mean"], "screen_mean": float(r.mean()),
+                         "screen_std": float(r.std())})
+        print(f"[export] snapshot {e['frames']}: logged {e['mean']:.1f}, {screen_episodes}-episode "
+              f"{r.mean():.1f} ± {r.std():.1f}")
+    best = min(screened, key=lambda d: abs(d["screen_mean"] - centre))
+    e = next(x for x in state["evals"] if x["frames"] == best["frames"])
+    pol = load_policy(task, snaps[e["frames"]])
+    rets = evaluate_policy(pol, task.env_id, eval_episodes, seed=30_000 + seed)
     st = dict(state)
-    st["frames"] = e["frames"]
+    st["frames"], st["wall_s"] = e["frames"], e["wall_s"]
     st["updates"] = max(0, e["frames"] - 5000)
-    st["wall_s"] = e["wall_s"]
     info = _finish(task, pol.net, st, e, seed, out_dir, rets, save_file, band, eval_seed=30_000 + seed,
                    note="closest snapshot to the band")
-    info["selection"] = (
-        f"training stepped over the band; snapshot at {e['frames']} steps chosen among the {candidates} "
-        "snapshots closest to the band centre by a fresh 20-episode evaluation (reset seeds 30000+)"
-    )
+    info["selection"] = {
+        "rule": f"snapshot whose {screen_episodes}-episode mean (reset seeds {50_000 + seed}..) is closest "
+                f"to the band centre {centre}, among snapshots logged within {window} of it",
+        "chosen_frames": e["frames"],
+        "screen": screened,
+        "training_frames_total": state["frames"],
+    }
     info["eval_history"] = state["evals"]
     _atomic_json(info, out_dir / f"{task.name}-medium.json")
     return info

@@ -173,6 +173,7 @@ def generate_dataset(
     collect_s = time.time() - t0
     root.mkdir(parents=True, exist_ok=True)
     tmp_root = Path(tempfile.mkdtemp(prefix=".tmp-torchrl_lamo-", dir=root))
+    keep = None
     try:
         with _minari_path(tmp_root):
             import warnings
@@ -225,9 +226,15 @@ def generate_dataset(
             if ns and ns not in list_local_namespaces():
                 create_namespace(ns)
         if final.exists():
-            raise FileExistsError(f"{final} appeared while generating; left untouched (new data in {tmp_root})")
+            keep = tmp_root  # do not throw the new data away: tell the user where it is
+            raise FileExistsError(
+                f"{final} appeared while generating (another process wrote it); it was left untouched. "
+                f"The new dataset is kept at {tmp_root / dataset_id}; use it with "
+                f"MINARI_DATASETS_PATH={tmp_root} or move it yourself."
+            )
         final.parent.mkdir(parents=True, exist_ok=True)
         os.replace(tmp_root / dataset_id, final)
     finally:
-        shutil.rmtree(tmp_root, ignore_errors=True)
+        if keep is None:
+            shutil.rmtree(tmp_root, ignore_errors=True)
     return final
