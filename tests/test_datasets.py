@@ -213,3 +213,20 @@ def test_committed_policies_load():
             assert card.exists()
     if not found:
         pytest.skip("no committed behaviour policy yet")
+
+
+def test_sac_behaviour_training_resumes_and_writes_card(tmp_path):
+    """The TorchRL SAC trainer: a checkpointed chunk, a resumed chunk, then the card."""
+    from torchrl_lamo.datasets.behavior import load_policy, train_policy
+
+    kw = dict(init_random_frames=200, frames_per_batch=50, eval_every=100, eval_every_near=100, eval_episodes=2,
+              confirm_episodes=2, workdir=tmp_path / "work", out_dir=tmp_path / "out", save_every=50, batch_size=64)
+    r = train_policy("hopper", steps=250, band=(1e8, 1e9), **kw)  # unreachable band: runs out of steps
+    assert r["done"] is False and r["frames"] == 250
+    assert (tmp_path / "work" / "checkpoint.pt").exists() and (tmp_path / "work" / "log.csv").exists()
+    r = train_policy("hopper", steps=400, band=(-1e9, 1e9), **kw)  # resumes, then any eval is in band
+    assert r["train_env_steps"] == 300 and r["eval"]["episodes"] == 2
+    card = json.loads((tmp_path / "out" / "hopper-medium.json").read_text())
+    assert card["env_id"] == "Hopper-v5" and card["seed"] == 0 and "torchrl" in card["versions"]
+    assert {"eval", "eval_independent", "eval_deterministic", "eval_history"} <= set(card)
+    load_policy("hopper", tmp_path / "out" / "hopper-medium.safetensors")

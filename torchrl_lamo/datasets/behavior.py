@@ -281,11 +281,14 @@ def train_policy(
     opt_actor = torch.optim.Adam(loss.actor_network_params.flatten_keys().values(), lr=lr)
     opt_q = torch.optim.Adam(loss.qvalue_network_params.flatten_keys().values(), lr=lr)
     opt_alpha = torch.optim.Adam([loss.log_alpha], lr=lr)
-    rb = ReplayBuffer(storage=LazyTensorStorage(min(steps, 1_000_000)), batch_size=batch_size)
+    ck = torch.load(ckpt_path, weights_only=False) if ckpt_path.exists() else None
+    # the buffer capacity is fixed at the first chunk (a resumed run may pass another `steps`)
+    capacity = ck["state"].get("buffer_size", min(steps, 1_000_000)) if ck else min(steps, 1_000_000)
+    rb = ReplayBuffer(storage=LazyTensorStorage(capacity), batch_size=batch_size)
 
-    state = {"frames": 0, "updates": 0, "wall_s": 0.0, "evals": [], "done": False, "next_eval": eval_every}
-    if ckpt_path.exists():
-        ck = torch.load(ckpt_path, weights_only=False)
+    state = {"frames": 0, "updates": 0, "wall_s": 0.0, "evals": [], "done": False, "next_eval": eval_every,
+             "buffer_size": capacity}
+    if ck is not None:
         loss.load_state_dict(ck["loss"])
         opt_actor.load_state_dict(ck["opt_actor"])
         opt_q.load_state_dict(ck["opt_q"])
@@ -293,6 +296,7 @@ def train_policy(
         torch.set_rng_state(ck["torch_rng"])
         np.random.set_state(ck["np_rng"])
         state = ck["state"]
+        state.setdefault("buffer_size", capacity)
         if rb_dir.exists():
             rb.loads(rb_dir)
         print(f"[train-policy] resumed {task.name} at {state['frames']} frames ({len(rb)} in buffer)")
