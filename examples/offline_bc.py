@@ -63,7 +63,7 @@ class Config:
 PRESETS = {
     "paper": dict(steps=100_000, eval_every=2500, eval_episodes=20, targets="paper"),
     # Same data, number of steps and evaluation as offline_lamo.py --preset cpu (BC ignores the target).
-    "cpu": dict(steps=1200, eval_every=400, eval_episodes=5, targets="1800", generate_transitions=50_000),
+    "cpu": dict(steps=400, eval_every=200, eval_episodes=5, targets="1800", generate_transitions=50_000),
     "smoke": dict(hidden=32, batch_size=16, steps=6, eval_every=3, eval_episodes=2, targets="1800",
                   eval_max_steps=30, log_every=1),
 }

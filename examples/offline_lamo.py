@@ -87,11 +87,13 @@ PRESETS = {
     "paper": dict(backbone="gpt2", pretrained=True, finetune="lora", context_len=20, batch_size=64, lr=1e-4,
                   weight_decay=1e-5, warmup_steps=2500, grad_clip=0.25, steps=100_000, eval_every=2500,
                   eval_episodes=20, targets="paper", lm_weight=0.1, lm_batch_size=2, lm_block_len=1024),
-    # < 10 min on 2 CPU cores, dataset generation included: the offline SmolLM2-135M, first 2 blocks.
+    # < 10 min on 2 CPU cores, dataset generation included: the offline SmolLM2-135M (first 2 of its
+    # 30 blocks, LoRA), short contexts and batches, a larger learning rate for the short budget, and
+    # no language term (lambda = 0 is one of the paper's settings; on this CPU the term costs more
+    # than the RL step, see docs/training.md). A 50K-transition hopper-medium is generated if missing.
     "cpu": dict(backbone="smollm2-135m", pretrained=True, n_layers=2, finetune="lora", context_len=10, batch_size=16,
-                steps=1200, warmup_steps=100, eval_every=400, eval_episodes=5, targets="3600,1800",
-                lm_weight=0.1, lm_batch_size=1, lm_block_len=64, lm_source="auto", lm_max_blocks=4096,
-                generate_transitions=50_000, log_every=10),
+                lr=3e-4, steps=400, warmup_steps=50, eval_every=200, eval_episodes=5, targets="3600,1800",
+                lm_weight=0.0, generate_transitions=50_000, log_every=10),
     # Seconds: a tiny random GPT-2, a few steps, short episodes (tests).
     "smoke": dict(backbone="gpt2-tiny", pretrained=False, finetune="lora", context_len=5, batch_size=8, steps=6,
                   warmup_steps=2, eval_every=3, eval_episodes=2, targets="3600,1800", eval_max_steps=30,
