@@ -5,7 +5,8 @@
 #
 # 1. Here, on the CPU machine, once:   bash benchmarks/gpu_check.sh --prepare
 #    downloads Python 3.12 wheels of what the GPU image lacks (torchrl, tensordict,
-#    gymnasium, mujoco, minari, peft, transformers and their small needs) into .whl/
+#    gymnasium, mujoco, minari, peft and their small needs) into .whl/; the image's own
+#    transformers (5.17) is used: 5.27 needs huggingface-hub>=2.4, the image has 1.33
 #    (ignored through .git/info/exclude; ~50 MB of the 64 MiB that may travel).
 # 2. On the device:  run(command="bash benchmarks/gpu_check.sh", carry=[".whl"], timeout_s=600)
 #
@@ -17,8 +18,8 @@ cd "$(dirname "$0")/.."
 MODE="${1:-run}"
 WHEELS=(
   "torchrl==0.15.0" "tensordict==0.15.7" "gymnasium==1.4.0" "mujoco==4.0.1" "minari==0.5.4"
-  "peft==0.22.0" "transformers==5.27.1" "farama-notifications" "glfw" "pyopengl" "orjson" "pyvers"
-  "portion" "sortedcontainers"
+  "peft==0.22.0" "farama-notifications" "glfw" "pyopengl" "orjson" "pyvers"
+  "portion" "sortedcontainers" "mujoco-core==4.0.1" "mujoco-studio==4.0.1" "hoptorch"
 )
 
 if [ "$MODE" = "--prepare" ]; then
