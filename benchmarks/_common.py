@@ -89,6 +89,8 @@ def machine_info(device: torch.device) -> dict:
         "versions": _versions(),
         "device": str(device),
         "loadavg_start": list(os.getloadavg()),
+        "threading_env": {k: os.environ.get(k) for k in ("OMP_NUM_THREADS", "OMP_WAIT_POLICY", "MKL_NUM_THREADS",
+                                                         "GOMP_SPINCOUNT", "KMP_BLOCKTIME")},
     }
     if device.type == "cuda":
         info["gpu"] = torch.cuda.get_device_name(device)
