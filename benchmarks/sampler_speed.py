@@ -2,9 +2,9 @@
 
     python benchmarks/sampler_speed.py [--dataset hopper-medium] [--threads 1] [--repeats 500]
 
-By default it uses a 1,000,000-transition dataset in the loader's layout (1000
-Hopper-shaped episodes of 1000 steps, obs 11, act 3); ``--dataset NAME`` uses a
-real (e.g. generated) Minari dataset instead. Writes
+It times a 1,000,000-transition dataset in the loader's layout (1000
+Hopper-shaped episodes of 1000 steps, obs 11, act 3) and, when it is available
+locally, the real ``hopper-medium`` dataset (or ``--dataset NAME``). Writes
 ``benchmarks/results/sampler_speed.json`` (atomic write).
 """
 from __future__ import annotations
@@ -64,23 +64,25 @@ def main():
     ap.add_argument("--repeats", type=int, default=500)
     ap.add_argument("--out", default=str(Path(__file__).resolve().parent / "results" / "sampler_speed.json"))
     args = ap.parse_args()
-    if args.dataset:
-        rb = LaMoReplayBuffer(args.dataset, ratio=1.0, seed=0, context_len=20, batch_size=64)
-        source = rb.dataset_id
-    else:
-        rb = LaMoReplayBuffer(million_step_td(), ratio=1.0, seed=0, context_len=20, batch_size=64)
-        source = "1000 x 1000-step episodes (obs 11, act 3), loader layout"
+    buffers = [("1000 x 1000-step episodes (obs 11, act 3), loader layout",
+                LaMoReplayBuffer(million_step_td(), ratio=1.0, seed=0, context_len=20, batch_size=64))]
+    names = [args.dataset] if args.dataset else ["hopper-medium"]
+    for name in names:
+        try:
+            rb = LaMoReplayBuffer(name, ratio=1.0, seed=0, context_len=20, batch_size=64, allow_download=False)
+            buffers.append((rb.dataset_id, rb))
+        except Exception as err:  # the real dataset is optional here
+            print(f"skipping {name}: {err}")
     rows = []
-    for t in args.threads:
-        torch.set_num_threads(t)
-        r = {"threads": t, **bench(rb, args.repeats)}
-        rows.append(r)
-        print(f"threads={t}: median {r['median_ms']:.3f} ms, p95 {r['p95_ms']:.3f} ms per 64x20 batch")
+    for source, rb in buffers:
+        for t in args.threads:
+            torch.set_num_threads(t)
+            r = {"dataset": source, "num_transitions": rb.num_transitions,
+                 "num_trajectories": rb.num_trajectories, "threads": t, **bench(rb, args.repeats)}
+            rows.append(r)
+            print(f"{source}: threads={t}: median {r['median_ms']:.3f} ms, p95 {r['p95_ms']:.3f} ms per 64x20 batch")
     result = {
         "benchmark": "LaMoReplayBuffer.sample(), B=64, K=20",
-        "dataset": source,
-        "num_transitions": rb.num_transitions,
-        "num_trajectories": rb.num_trajectories,
         "target_ms": 5.0,
         "results": rows,
         "machine": {"cpu_count": os.cpu_count(), "platform": platform.platform(), "processor": platform.processor()},
