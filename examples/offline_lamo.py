@@ -90,7 +90,8 @@ PRESETS = {
     # < 10 min on 2 CPU cores, dataset generation included: the offline SmolLM2-135M (first 2 of its
     # 30 blocks, LoRA), short contexts and batches, a larger learning rate for the short budget, and
     # no language term (lambda = 0 is one of the paper's settings; on this CPU the term costs more
-    # than the RL step, see docs/training.md). A 50K-transition hopper-medium is generated if missing.
+    # than the RL step, see docs/training.md). A 50K-transition hopper-medium
+    # (its own Minari id, torchrl_lamo/hopper/medium-50k-seed0-v0) is generated if none is found.
     "cpu": dict(backbone="smollm2-135m", pretrained=True, n_layers=2, finetune="lora", context_len=10, batch_size=16,
                 lr=3e-4, steps=400, warmup_steps=50, eval_every=200, eval_episodes=5, targets="3600,1800",
                 lm_weight=0.0, generate_transitions=50_000, log_every=10),

@@ -654,13 +654,23 @@ def load_offline_data(dataset: str, env: str, *, ratio: float, seed: int, contex
     except DatasetNotFoundError:
         if not generate_transitions:
             raise
-        print(f"Dataset {dataset!r} not found: generating it ({generate_transitions} transitions, seed {data_seed}) "
-              "from the committed behaviour policy...")
-        t0 = time.perf_counter()
-        generate_dataset(dataset, transitions=int(generate_transitions), seed=int(data_seed), progress=progress)
-        gen_time = time.perf_counter() - t0
-        generated = True
-        rb = LaMoReplayBuffer(dataset, ratio=ratio, seed=seed, context_len=context_len, batch_size=batch_size,
+        # A generated dataset of a non-default size gets its own Minari id, so it never takes
+        # the canonical name (``torchrl_lamo/<task>/medium-v0``, 1M transitions, as D4RL) that
+        # `python -m torchrl_lamo.datasets generate <task>-medium` writes and later runs expect.
+        from .datasets import minari_root
+
+        n = int(generate_transitions)
+        sized_id = f"torchrl_lamo/{task.name}/medium-{n // 1000}k-seed{int(data_seed)}-v0" if n % 1000 == 0 \
+            else f"torchrl_lamo/{task.name}/medium-{n}-seed{int(data_seed)}-v0"
+        if not (minari_root() / sized_id / "data" / "metadata.json").exists():
+            print(f"Dataset {dataset!r} not found: generating {sized_id} ({n} transitions, seed {data_seed}) "
+                  "from the committed behaviour policy...")
+            t0 = time.perf_counter()
+            generate_dataset(f"{task.name}-medium", transitions=n, seed=int(data_seed), dataset_id=sized_id,
+                             progress=progress)
+            gen_time = time.perf_counter() - t0
+            generated = True
+        rb = LaMoReplayBuffer(sized_id, ratio=ratio, seed=seed, context_len=context_len, batch_size=batch_size,
                               allow_download=False)
     if rb.task is not None and rb.task.name != task.name:
         raise ValueError(f"--dataset {dataset} holds {rb.task.name} data but --env is {task.name}.")
