@@ -17,7 +17,14 @@ segment, padding included. Results use the same ``results.json`` schema as LaMo.
 
 from __future__ import annotations
 
-import dataclasses
+import os
+
+# Before torch loads OpenMP: idle OpenMP threads sleep instead of spinning. On a shared or
+# small CPU, spinning threads wait for descheduled siblings in every parallel region
+# (measured 10.0 s -> 1.2 s per cpu-preset step on 2 busy cores; benchmarks/README.md).
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+import dataclasses  # noqa: E402
 import time
 from dataclasses import dataclass, field
 from types import SimpleNamespace
