@@ -330,7 +330,7 @@ def write_markdown(result: dict, path: Path) -> None:
             f"{r['peak_memory_bytes'] / 2**30:.2f} | {r['params']['trainable']:,} |"
         )
     lines += ["", "FLOP conventions: `benchmarks/_common.py` docstring; model FLOP excludes activation-checkpoint "
-              "recomputation, executed FLOP (FlopCounterMode) includes it.", ""]
+              "recomputation, executed FLOP (torch.utils.flop_counter formulas in a dispatch mode) includes it.", ""]
     path.write_text("\n".join(lines))
 
 
