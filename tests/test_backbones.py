@@ -221,3 +221,21 @@ def test_builtin_offline_backbone_is_really_pretrained(smollm2):
     with torch.no_grad():
         pre, rnd = backbone.language_loss(ids).item(), random.language_loss(ids).item()
     assert pre < 4.0 < 9.0 < rnd, (pre, rnd)
+
+
+@pytest.mark.parametrize("name", ["gpt2-tiny", "llama-tiny"])
+def test_language_loss_gradients_match_plain_lm_loss(name):
+    """LoRA mode (frozen head, fused CE path): the LoRA gradients equal those of the
+    plain Hugging Face loss computed through the same adapted model."""
+    backbone = load_backbone(name, pretrained=False, seed=0)
+    backbone.set_finetune_mode("lora")
+    backbone.eval()
+    for n, p in backbone.lm.named_parameters():  # B != 0, so A gets a gradient too
+        if "lora_B" in n:
+            torch.nn.init.normal_(p, std=0.02)
+    ids = torch.randint(0, 1024, (2, 24))
+    lora = [p for n, p in backbone.lm.named_parameters() if p.requires_grad]
+    ours = torch.autograd.grad(backbone.language_loss(ids, chunk_size=13), lora)
+    ref = torch.autograd.grad(backbone.lm(input_ids=ids, labels=ids).loss, lora)
+    for a, b in zip(ours, ref):
+        torch.testing.assert_close(a, b, atol=1e-6, rtol=1e-4)

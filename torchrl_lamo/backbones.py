@@ -422,13 +422,19 @@ class LanguageBackbone(nn.Module):
             labels = labels.masked_fill(attention_mask[:, 1:].reshape(-1) == 0, -100)
         n_valid = (labels != -100).sum().clamp_min(1)
         head = self.lm.get_output_embeddings()
-        total = hidden.new_zeros((), dtype=torch.float32)
-        for start in range(0, hidden.shape[0], chunk_size):
-            h, y = hidden[start : start + chunk_size], labels[start : start + chunk_size]
-            if torch.is_grad_enabled() and h.requires_grad:
-                total = total + checkpoint(_chunk_ce_sum, head, h, y, use_reentrant=False)
-            else:
-                total = total + _chunk_ce_sum(head, h, y)
+        head_frozen = isinstance(head, nn.Linear) and not any(p.requires_grad for p in head.parameters())
+        if torch.is_grad_enabled() and hidden.requires_grad and head_frozen:
+            # LoRA / frozen modes: the head is frozen, so d(CE)/d(hidden) can be formed in the
+            # forward pass (two head matmuls per chunk instead of three, nothing recomputed).
+            total = _FrozenHeadCrossEntropy.apply(hidden, head.weight, head.bias, labels, chunk_size)
+        else:
+            total = hidden.new_zeros((), dtype=torch.float32)
+            for start in range(0, hidden.shape[0], chunk_size):
+                h, y = hidden[start : start + chunk_size], labels[start : start + chunk_size]
+                if torch.is_grad_enabled() and h.requires_grad:
+                    total = total + checkpoint(_chunk_ce_sum, head, h, y, use_reentrant=False)
+                else:
+                    total = total + _chunk_ce_sum(head, h, y)
         return total / n_valid
 
     # ------------------------------------------------------------------ bookkeeping
@@ -480,6 +486,39 @@ def _dense_block_diagonal_class():
             return F.linear(x, self.weight_as_blockdiagonal_matrix())
 
     return DenseBlockDiagonalLinear
+
+
+class _FrozenHeadCrossEntropy(torch.autograd.Function):
+    """Summed next-token CE of ``hidden [n, d]`` under a frozen head ``weight [V, d]``.
+
+    Chunk by chunk, the forward pass computes the logits, the loss and, because
+    ``d CE / d logits = softmax - onehot`` is known right there, the gradient with respect
+    to ``hidden``. Only that ``[n, d]`` gradient is kept for backward: no ``[n, V]`` logits
+    are stored and none are recomputed.
+    """
+
+    @staticmethod
+    def forward(ctx, hidden, weight, bias, labels, chunk_size: int):
+        grad_hidden = torch.empty_like(hidden)
+        total = torch.zeros((), dtype=torch.float32, device=hidden.device)
+        for start in range(0, hidden.shape[0], chunk_size):
+            h, y = hidden[start : start + chunk_size], labels[start : start + chunk_size]
+            logits = F.linear(h, weight.to(h.dtype), None if bias is None else bias.to(h.dtype)).float()
+            valid = y != -100
+            y0 = y.clamp_min(0)
+            lse = torch.logsumexp(logits, dim=-1)
+            total += ((lse - logits.gather(1, y0[:, None]).squeeze(1)) * valid).sum()
+            probs = logits.sub_(lse[:, None]).exp_()  # softmax, in place of the logits
+            probs.scatter_add_(1, y0[:, None], -torch.ones_like(probs[:, :1]))
+            probs.mul_(valid[:, None])
+            grad_hidden[start : start + chunk_size] = (probs.to(h.dtype) @ weight.to(h.dtype)).to(hidden.dtype)
+        ctx.save_for_backward(grad_hidden)
+        return total
+
+    @staticmethod
+    def backward(ctx, grad_total):
+        (grad_hidden,) = ctx.saved_tensors
+        return grad_hidden * grad_total.to(grad_hidden.dtype), None, None, None, None
 
 
 def _chunk_ce_sum(head: nn.Module, hidden: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:

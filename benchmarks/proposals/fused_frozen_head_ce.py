@@ -1,4 +1,8 @@
-"""Proposal for the core (``torchrl_lamo/backbones.py``, ``LanguageBackbone.language_loss``):
+"""Now integrated as ``_FrozenHeadCrossEntropy`` in ``torchrl_lamo/backbones.py`` (used by
+``language_loss`` whenever the head is frozen); measured with this script on a quiet
+2-core CPU: head fwd+bwd 3.31 s -> 2.02 s at GPT-2 size (2 x 1024 tokens).
+
+Original proposal for the core (``torchrl_lamo/backbones.py``, ``LanguageBackbone.language_loss``):
 a fused chunked cross-entropy for a *frozen* LM head that computes the gradient with
 respect to the hidden states during the forward pass, chunk by chunk.
 
