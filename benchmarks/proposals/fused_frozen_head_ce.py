@@ -33,32 +33,8 @@ import torch
 import torch.nn.functional as F
 
 
-class FrozenHeadCE(torch.autograd.Function):
-    """Sum of next-token CE over ``hidden [n, d]`` with a frozen head ``weight [V, d]``."""
-
-    @staticmethod
-    def forward(ctx, hidden, weight, bias, labels, chunk_size: int):
-        grad_h = torch.empty_like(hidden)
-        total = torch.zeros((), dtype=torch.float32, device=hidden.device)
-        for s in range(0, hidden.shape[0], chunk_size):
-            h, y = hidden[s : s + chunk_size], labels[s : s + chunk_size]
-            logits = F.linear(h, weight, bias).float()
-            valid = y != -100
-            y0 = y.clamp_min(0)
-            lse = torch.logsumexp(logits, dim=-1)
-            total += ((lse - logits.gather(1, y0[:, None]).squeeze(1)) * valid).sum()
-            # d(sum CE)/d logits = softmax - onehot, zero on ignored positions (in place on logits)
-            p = logits.sub_(lse[:, None]).exp_()
-            p.scatter_add_(1, y0[:, None], -torch.ones_like(p[:, :1]))
-            p.mul_(valid[:, None])
-            grad_h[s : s + chunk_size] = (p.to(weight.dtype) @ weight).to(hidden.dtype)
-        ctx.save_for_backward(grad_h)
-        return total
-
-    @staticmethod
-    def backward(ctx, grad_total):
-        (grad_h,) = ctx.saved_tensors
-        return grad_h * grad_total.to(grad_h.dtype), None, None, None, None
+# The integrated implementation, measured against the checkpointed path it replaces.
+from torchrl_lamo.backbones import _FrozenHeadCrossEntropy as FrozenHeadCE  # noqa: E402
 
 
 def fused_ce_sum(head: torch.nn.Linear, hidden, labels, chunk_size: int = 1024):
