@@ -224,9 +224,21 @@ def test_sac_behaviour_training_resumes_and_writes_card(tmp_path):
     r = train_policy("hopper", steps=250, band=(1e8, 1e9), **kw)  # unreachable band: runs out of steps
     assert r["done"] is False and r["frames"] == 250
     assert (tmp_path / "work" / "checkpoint.pt").exists() and (tmp_path / "work" / "log.csv").exists()
+    torch.load(tmp_path / "work" / "checkpoint.pt", weights_only=True)  # no pickled code, RNG states as tensors
     r = train_policy("hopper", steps=400, band=(-1e9, 1e9), **kw)  # resumes, then any eval is in band
     assert r["train_env_steps"] == 300 and r["eval"]["episodes"] == 2
     card = json.loads((tmp_path / "out" / "hopper-medium.json").read_text())
     assert card["env_id"] == "Hopper-v5" and card["seed"] == 0 and "torchrl" in card["versions"]
     assert {"eval", "eval_independent", "eval_deterministic", "eval_history"} <= set(card)
     load_policy("hopper", tmp_path / "out" / "hopper-medium.safetensors")
+
+
+def test_sac_corrupt_checkpoint_clear_error_nothing_deleted(tmp_path):
+    from torchrl_lamo.datasets.behavior import train_policy
+
+    work = tmp_path / "work"
+    work.mkdir()
+    (work / "checkpoint.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(RuntimeError, match="move its folder aside"):
+        train_policy("hopper", steps=100, workdir=work, out_dir=tmp_path / "out")
+    assert (work / "checkpoint.pt").read_bytes() == b"not a checkpoint"

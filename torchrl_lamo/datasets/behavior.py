@@ -37,6 +37,7 @@ import torch
 from torch import nn
 
 from ..tasks import Task, get_task
+from ..training import rng_state, set_rng_state
 
 __all__ = [
     "POLICY_DIR",
@@ -207,13 +208,25 @@ def _versions() -> dict:
 
     return {
         "python": platform.python_version(),
-        "torch": torch.__version__,
+        "torch": str(torch.__version__),
         "torchrl": torchrl.__version__,
         "tensordict": tensordict.__version__,
         "gymnasium": gymnasium.__version__,
         "mujoco": mujoco.__version__,
         "numpy": np.__version__,
     }
+
+
+def _load_checkpoint(path: Path) -> dict:
+    """Read a training checkpoint without unpickling code (tensors, numbers, strings only)."""
+    try:
+        return torch.load(path, weights_only=True, map_location="cpu")
+    except Exception as err:
+        raise RuntimeError(
+            f"could not read the SAC checkpoint {path} ({type(err).__name__}: {str(err).splitlines()[0]}). "
+            f"It is corrupt or was written by an older torchrl_lamo; move its folder aside to restart "
+            f"training, or pass another --workdir."
+        ) from err
 
 
 def _atomic_torch_save(obj, path: Path):
@@ -281,7 +294,7 @@ def train_policy(
     opt_actor = torch.optim.Adam(loss.actor_network_params.flatten_keys().values(), lr=lr)
     opt_q = torch.optim.Adam(loss.qvalue_network_params.flatten_keys().values(), lr=lr)
     opt_alpha = torch.optim.Adam([loss.log_alpha], lr=lr)
-    ck = torch.load(ckpt_path, weights_only=False) if ckpt_path.exists() else None
+    ck = _load_checkpoint(ckpt_path) if ckpt_path.exists() else None
     # the buffer capacity is fixed at the first chunk (a resumed run may pass another `steps`)
     capacity = ck["state"].get("buffer_size", min(steps, 1_000_000)) if ck else min(steps, 1_000_000)
     rb = ReplayBuffer(storage=LazyTensorStorage(capacity), batch_size=batch_size)
@@ -293,8 +306,7 @@ def train_policy(
         opt_actor.load_state_dict(ck["opt_actor"])
         opt_q.load_state_dict(ck["opt_q"])
         opt_alpha.load_state_dict(ck["opt_alpha"])
-        torch.set_rng_state(ck["torch_rng"])
-        np.random.set_state(ck["np_rng"])
+        set_rng_state(ck["rng"])
         state = ck["state"]
         state.setdefault("buffer_size", capacity)
         if rb_dir.exists():
@@ -321,8 +333,7 @@ def train_policy(
                 "opt_actor": opt_actor.state_dict(),
                 "opt_q": opt_q.state_dict(),
                 "opt_alpha": opt_alpha.state_dict(),
-                "torch_rng": torch.get_rng_state(),
-                "np_rng": np.random.get_state(),
+                "rng": rng_state(),
                 "state": state,
             },
             ckpt_path,
@@ -453,7 +464,7 @@ def export_closest_snapshot(task_name: str, workdir=None, out_dir=None, eval_epi
     task = get_task(task_name)
     workdir = Path(workdir or Path("runs") / "behavior" / task.name)
     out_dir = Path(out_dir) if out_dir is not None else POLICY_DIR
-    ck = torch.load(workdir / "checkpoint.pt", weights_only=False)
+    ck = _load_checkpoint(workdir / "checkpoint.pt")
     state = ck["state"]
     band = task.medium_band
     centre = 0.5 * (band[0] + band[1])
