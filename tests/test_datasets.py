@@ -1,6 +1,7 @@
 """Loader, resolution, subsampling and generation tests on tiny real Minari datasets."""
 import json
 
+import gymnasium as gym
 import minari
 import numpy as np
 import pytest
@@ -184,6 +185,17 @@ def test_generate_writes_minari_dataset(roots, random_policy):
     assert (path / "data" / "main_data.hdf5").stat().st_mtime_ns == stamp
 
 
+@pytest.mark.parametrize("name", ["hopper-medium", "halfcheetah-medium", "walker2d-medium"])
+def test_generate_from_committed_policy_loads_through_buffer(roots, name):
+    """Each medium dataset can be made from its committed policy and read by the buffer;
+    even one or two episodes score far above a random policy (D4RL-normalised ~0)."""
+    generate_dataset(name, transitions=1000, seed=3, num_envs=1, progress=False)
+    rb = LaMoReplayBuffer(name, allow_download=False, batch_size=4)
+    assert rb.num_transitions >= 1000 and rb.normalized_score > 15
+    batch = rb.sample()
+    assert batch["observation"].shape[:2] == (4, rb.context_len) and batch["mask"].any()
+
+
 def test_interrupted_generation_leaves_nothing(roots, random_policy, monkeypatch):
     real = minari.create_dataset_from_buffers
 
@@ -198,21 +210,22 @@ def test_interrupted_generation_leaves_nothing(roots, random_policy, monkeypatch
     assert not [p for p in roots.iterdir() if p.name.startswith(".tmp")]
 
 
-def test_committed_policies_load():
-    from torchrl_lamo.datasets.behavior import load_policy, policy_path
+def test_committed_policies_load_and_act_like_trained_policies():
+    """All three medium policies are committed, with cards, and they walk/run: over the
+    first 100 steps each earns > 100 reward (a random policy earns < 60 and falls)."""
+    from torchrl_lamo.datasets.behavior import evaluate_policy, load_policy, policy_path
     from torchrl_lamo.tasks import TASKS
 
-    found = 0
-    for name in TASKS:
-        st, card = policy_path(name)
-        if st.exists():
-            found += 1
-            pol = load_policy(name)
-            a = pol.act(np.zeros((5, pol.net[0][0].in_features)))
-            assert a.shape[0] == 5 and np.abs(a).max() <= 1
-            assert card.exists()
-    if not found:
-        pytest.skip("no committed behaviour policy yet")
+    for name, task in TASKS.items():
+        st, card_path = policy_path(name)
+        assert st.exists() and card_path.exists(), f"missing committed policy for {name}"
+        card = json.loads(card_path.read_text())
+        # "medium": a D4RL-normalised score of roughly a third to two thirds of expert
+        assert card["env_id"] == task.env_id and 30 <= card["eval"]["normalized_score"] <= 75
+        pol = load_policy(name)
+        assert pol.net[0][0].in_features == gym.make(task.env_id).observation_space.shape[0]
+        rets = evaluate_policy(pol, task.env_id, num_episodes=2, seed=0, max_steps=100)
+        assert rets.min() > 100, (name, rets)
 
 
 def test_sac_behaviour_training_resumes_and_writes_card(tmp_path):
