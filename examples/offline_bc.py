@@ -53,7 +53,7 @@ class Config:
     grad_clip: float = field(default=0.0, metadata={"help": "global grad-norm clip (0: off)"})
     eval_every: int = field(default=2500, metadata={"help": "evaluate every N steps (and at the end)"})
     eval_episodes: int = field(default=20, metadata={"help": "episodes per target return"})
-    targets: str = field(default="paper", metadata={"help": "comma-separated raw target returns, or 'paper'"})
+    targets: str = field(default="paper", metadata={"help": "comma-separated raw target returns, or 'paper' / 'paper-ends' / 'paper-min' (the task's paper targets)"})
     eval_max_steps: int = field(default=1000, metadata={"help": "maximum episode length in evaluation"})
     device: str = field(default="auto", metadata={"help": "auto, cpu or cuda"})
     threads: int | None = field(default=None, metadata={"help": "torch CPU threads"})
@@ -70,8 +70,8 @@ class Config:
 PRESETS = {
     "paper": dict(steps=100_000, eval_every=2500, eval_episodes=20, targets="paper"),
     # Same data, number of steps and evaluation as offline_lamo.py --preset cpu (BC ignores the target).
-    "cpu": dict(steps=400, eval_every=200, eval_episodes=5, targets="1800", generate_transitions=50_000),
-    "smoke": dict(hidden=32, batch_size=16, steps=6, eval_every=3, eval_episodes=2, targets="1800",
+    "cpu": dict(steps=400, eval_every=200, eval_episodes=5, targets="paper-min", generate_transitions=50_000),
+    "smoke": dict(hidden=32, batch_size=16, steps=6, eval_every=3, eval_episodes=2, targets="paper-min",
                   eval_max_steps=30, log_every=1),
 }
 

@@ -68,7 +68,7 @@ class Config:
     # evaluation
     eval_every: int = field(default=2500, metadata={"help": "evaluate every N steps (and at the end)"})
     eval_episodes: int = field(default=20, metadata={"help": "episodes per target return"})
-    targets: str = field(default="paper", metadata={"help": "comma-separated raw target returns, or 'paper'"})
+    targets: str = field(default="paper", metadata={"help": "comma-separated raw target returns, or 'paper' / 'paper-ends' / 'paper-min' (the task's paper targets)"})
     eval_max_steps: int = field(default=1000, metadata={"help": "maximum episode length in evaluation"})
     # run
     device: str = field(default="auto", metadata={"help": "auto, cpu or cuda"})
@@ -87,9 +87,9 @@ PRESETS = {
     "paper": dict(steps=100_000, eval_every=2500, eval_episodes=20, targets="paper", batch_size=64, context_len=20),
     # Same data, budget and evaluation as offline_lamo.py --preset cpu.
     "cpu": dict(steps=400, warmup_steps=50, lr=3e-4, batch_size=16, context_len=10, eval_every=200, eval_episodes=5,
-                targets="3600,1800", generate_transitions=50_000),
+                targets="paper-ends", generate_transitions=50_000),
     "smoke": dict(n_embd=32, n_layer=1, n_head=1, n_inner=64, context_len=5, batch_size=8, steps=6, warmup_steps=2,
-                  eval_every=3, eval_episodes=2, targets="3600,1800", eval_max_steps=30, log_every=1),
+                  eval_every=3, eval_episodes=2, targets="paper-ends", eval_max_steps=30, log_every=1),
 }
 
 

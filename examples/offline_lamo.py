@@ -74,7 +74,7 @@ class Config:
     # evaluation
     eval_every: int = field(default=2500, metadata={"help": "evaluate every N steps (and at the end)"})
     eval_episodes: int = field(default=20, metadata={"help": "episodes per target return"})
-    targets: str = field(default="paper", metadata={"help": "comma-separated raw target returns, or 'paper'"})
+    targets: str = field(default="paper", metadata={"help": "comma-separated raw target returns, or 'paper' / 'paper-ends' / 'paper-min' (the task's paper targets)"})
     eval_max_steps: int = field(default=1000, metadata={"help": "maximum episode length in evaluation"})
     # run
     device: str = field(default="auto", metadata={"help": "auto, cpu or cuda"})
@@ -100,11 +100,11 @@ PRESETS = {
     # than the RL step, see docs/training.md). A 50K-transition hopper-medium
     # (its own Minari id, torchrl_lamo/hopper/medium-50k-seed0-v0) is generated if none is found.
     "cpu": dict(backbone="smollm2-135m", pretrained=True, n_layers=2, finetune="lora", context_len=10, batch_size=16,
-                lr=3e-4, steps=400, warmup_steps=50, eval_every=200, eval_episodes=5, targets="3600,1800",
+                lr=3e-4, steps=400, warmup_steps=50, eval_every=200, eval_episodes=5, targets="paper-ends",
                 lm_weight=0.0, generate_transitions=50_000, log_every=10),
     # Seconds: a tiny random GPT-2, a few steps, short episodes (tests).
     "smoke": dict(backbone="gpt2-tiny", pretrained=False, finetune="lora", context_len=5, batch_size=8, steps=6,
-                  warmup_steps=2, eval_every=3, eval_episodes=2, targets="3600,1800", eval_max_steps=30,
+                  warmup_steps=2, eval_every=3, eval_episodes=2, targets="paper-ends", eval_max_steps=30,
                   lm_weight=0.0, log_every=1),
 }
 

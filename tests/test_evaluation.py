@@ -95,6 +95,10 @@ def test_parse_targets():
     assert parse_targets("3600, 1800", hopper) == [3600.0, 1800.0]
     assert parse_targets("paper", hopper) == [3600.0, 2600.0, 2200.0, 1800.0]
     assert parse_targets(None, hopper) == list(hopper.target_returns)
+    walker = get_task("walker2d")
+    assert parse_targets("paper-ends", hopper) == [3600.0, 1800.0]
+    assert parse_targets("paper-ends", walker) == [5000.0, 2500.0]
+    assert parse_targets("paper-min", walker) == [2500.0]
     for bad in ("36OO,1800", "3600,,1800", "nan", "1800,1800"):
         with pytest.raises(ValueError, match="targets"):
             parse_targets(bad, hopper)

@@ -72,11 +72,16 @@ def episode_seeds(seed: int, round_index: int, episodes: int) -> list[int]:
 
 
 def parse_targets(text: str | Sequence[float] | None, task: Task) -> list[float]:
-    """Parse ``--targets`` (``"3600,1800"``; ``None``/``""``/``"paper"``: the paper's targets)."""
-    if text is None or (isinstance(text, str) and text.strip().lower() in ("", "paper")):
+    """Parse ``--targets``: raw returns (``"3600,1800"``), or one of the task's paper
+    target sets: ``"paper"`` (all; also ``None``/``""``), ``"paper-ends"`` (its highest
+    and lowest, what the short presets evaluate) or ``"paper-min"`` (its lowest)."""
+    key = "paper" if text is None else text.strip().lower() if isinstance(text, str) else None
+    if key in ("", "paper", "paper-ends", "paper-min"):
         if not task.target_returns:
             raise ValueError(f"Task {task.name!r} has no paper target returns; pass --targets, e.g. '3600,1800'.")
-        return [float(t) for t in task.target_returns]
+        paper = sorted((float(t) for t in task.target_returns), reverse=True)
+        return {"paper-ends": [paper[0], paper[-1]], "paper-min": [paper[-1]]}.get(key, paper) if len(paper) > 1 \
+            else paper
     if isinstance(text, str):
         parts = [p.strip() for p in text.split(",")]
         try:

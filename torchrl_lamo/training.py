@@ -565,7 +565,7 @@ def parse_config(config_cls, presets: dict[str, dict], argv=None, *, description
     import argparse
 
     fields = {f.name: f for f in dataclasses.fields(config_cls)}
-    p = argparse.ArgumentParser(description=description, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p = argparse.ArgumentParser(description=description)
     for name, f in fields.items():
         if name in ("preset",):
             continue
