@@ -370,7 +370,8 @@ def main(argv=None) -> dict:
         else:
             datasets[task] = None
             if not args.allow_generate:
-                extra = [*extra, "--generate-transitions", "0"]
+                if "--generate-transitions" not in extra:  # once, however many tasks
+                    extra = [*extra, "--generate-transitions", "0"]
                 if not args.dry_run:
                     _wait_for_dataset(f"{task}-medium", args.wait_data)
     for seed in seeds:
