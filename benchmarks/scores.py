@@ -22,6 +22,7 @@ Outputs (prefix ``benchmarks/results/scores`` for the ``cpu`` preset,
 ``.md`` (mean +/- std normalised score per cell beside the paper's numbers) and ``.png``.
 
     python benchmarks/scores.py --preset smoke                          # tiny generated data, ~1-2 min
+    python benchmarks/scores.py --preset cpu --tasks hopper,walker2d --seeds 0,1,2 --collect   # tables only
     python benchmarks/scores.py --preset cpu --tasks hopper --ratios 0.01 --seeds 0,1,2
     python benchmarks/scores.py --preset paper --tasks hopper,halfcheetah,walker2d \\
         --ratios 0.005,0.01,0.1,1 --seeds 0,1,2 --extra "--device cuda"    # the GPU grid
@@ -339,7 +340,9 @@ def main(argv=None) -> dict:
                    help="let a run generate a missing dataset (off: the shared dataset must exist, so a grid never "
                         "writes a small stand-in over a dataset someone else is generating)")
     p.add_argument("--wait-data", type=float, default=0, help="seconds to wait for a missing dataset")
-    p.add_argument("--dry-run", action="store_true", help="print the commands only")
+    p.add_argument("--dry-run", action="store_true", help="print the commands only; write nothing")
+    p.add_argument("--collect", action="store_true",
+                   help="start no run: rebuild the .json/.md/.png from the finished runs in --runs-dir")
     args = p.parse_args(argv)
 
     algos = [a.strip() for a in args.algos.split(",") if a.strip()]
@@ -378,19 +381,25 @@ def main(argv=None) -> dict:
         for task in tasks:
             for ratio in ratios:
                 for algo in algos:
-                    if args.time_budget and time.perf_counter() - t_start > args.time_budget:
+                    over_budget = args.time_budget and time.perf_counter() - t_start > args.time_budget
+                    if args.collect or over_budget:
                         rec = {"algo": algo, "task": task, "ratio": ratio, "seed": seed,
-                               "status": "not run (time budget)"}
+                               "status": "not run (--collect)" if args.collect else "not run (time budget)"}
                         res = _read_results(runs_dir / algo / f"{task}-r{ratio:g}-s{seed}")
                         if res is not None and res.get("finished"):
                             rec.update(_summary(res), status="done (cached)")
                     else:
                         rec = do_run(algo, args.preset, task, ratio, seed, runs_dir, datasets[task], extra,
                                      args.timeout, args.dry_run)
+                        if args.dry_run and "command" in rec:
+                            print(rec["command"])
                     result["runs"].append(rec)
                     result["cells"] = cells(result["runs"], paper_ratio)
-                    C.write_json(prefix.with_suffix(".json"), result)
+                    if not args.dry_run:
+                        C.write_json(prefix.with_suffix(".json"), result)
     result["cells"] = cells(result["runs"], paper_ratio)
+    if args.dry_run:  # commands only: the committed results stay as they are
+        return result
     result["loadavg_end"] = list(os.getloadavg())
     result["wall_s"] = time.perf_counter() - t_start
     C.write_json(prefix.with_suffix(".json"), result)

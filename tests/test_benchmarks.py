@@ -119,6 +119,13 @@ def test_scores_tables_from_cached_runs(tmp_path):
     res = sc.main(["--preset", "cpu", "--tasks", "hopper", "--ratios", "0.01", "--seeds", "0,1",
                    "--algos", "lamo,bc,torchrl-dt", "--runs-dir", str(runs), "--out-prefix", str(prefix),
                    "--dataset", "unused", "--dry-run"])
+    assert not prefix.parent.exists()  # a dry run writes nothing (the committed results stay)
+    assert {r["status"] for r in res["runs"]} <= {"done (cached)", "dry-run", "missing-script"}
+    cmd = next(r["command"] for r in res["runs"] if r["algo"] == "torchrl-dt")
+    assert "--preset cpu" in cmd and "--ratio 0.01" in cmd and "--dataset unused" in cmd
+    res = sc.main(["--preset", "cpu", "--tasks", "hopper", "--ratios", "0.01", "--seeds", "0,1",
+                   "--algos", "lamo,bc,torchrl-dt", "--runs-dir", str(runs), "--out-prefix", str(prefix),
+                   "--dataset", "unused", "--collect"])
     saved = json.loads(prefix.with_suffix(".json").read_text())
     assert saved["cells"] == res["cells"]
     by = {(c["algo"]): c for c in saved["cells"]}
@@ -126,10 +133,7 @@ def test_scores_tables_from_cached_runs(tmp_path):
     assert by["lamo"]["n_seeds"] == 2 and by["lamo"]["paper"] == 52.0 and by["bc"]["paper"] == 50.0
     statuses = {(r["algo"], r["seed"]): r["status"] for r in saved["runs"]}
     assert statuses[("lamo", 0)] == "done (cached)"
-    assert statuses[("torchrl-dt", 0)] in ("dry-run", "missing-script")
-    if statuses[("torchrl-dt", 0)] == "dry-run":
-        cmd = next(r["command"] for r in saved["runs"] if r["algo"] == "torchrl-dt")
-        assert "--preset cpu" in cmd and "--ratio 0.01" in cmd and "--dataset unused" in cmd
+    assert statuses[("torchrl-dt", 0)] == "not run (--collect)"
     md = prefix.with_suffix(".md").read_text()
     assert "45.0 +/- 5.0" in md and "52.0 (LaMo)" in md
     assert prefix.with_suffix(".png").stat().st_size > 0
