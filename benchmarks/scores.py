@@ -89,6 +89,8 @@ def make_smoke_dataset(root: Path, task: str = "hopper", n_episodes: int = 12, s
         return path
     import minari
 
+    from torchrl_lamo.datasets.generate import using_minari_root
+
     rng = np.random.default_rng(seed)
     eps = []
     for i in range(n_episodes):
@@ -104,20 +106,13 @@ def make_smoke_dataset(root: Path, task: str = "hopper", n_episodes: int = 12, s
         env.close()
         eps.append(EpisodeBuffer(id=i, seed=seed * 1000 + i, observations=np.stack(obs), actions=np.stack(act),
                                  rewards=rew, terminations=term, truncations=trunc, infos={}))
-    old = os.environ.get("MINARI_DATASETS_PATH")
-    os.environ["MINARI_DATASETS_PATH"] = str(root)
-    try:
+    with using_minari_root(root):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             minari.create_dataset_from_buffers(
                 dataset_id=dataset_id, buffer=eps, env=t.env_id, eval_env=t.env_id, algorithm_name="random-0.3",
                 author="benchmarks/scores.py smoke", author_email="n/a", code_permalink="benchmarks/scores.py",
                 ref_min_score=t.ref_min_score, ref_max_score=t.ref_max_score)
-    finally:
-        if old is None:
-            os.environ.pop("MINARI_DATASETS_PATH", None)
-        else:
-            os.environ["MINARI_DATASETS_PATH"] = old
     return path
 
 

@@ -37,13 +37,11 @@ def rollout_episodes(limits=(6, 40, 9, 25, 3, 60, 12, 18), seed=0, scale=0.3):
 
 
 def write_dataset(root, episodes, dataset_id=DATASET_ID):
-    import os
-
     import minari
 
-    old = os.environ.get("MINARI_DATASETS_PATH")
-    os.environ["MINARI_DATASETS_PATH"] = str(root)
-    try:
+    from torchrl_lamo.datasets.generate import using_minari_root
+
+    with using_minari_root(root):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             minari.create_dataset_from_buffers(
@@ -51,9 +49,4 @@ def write_dataset(root, episodes, dataset_id=DATASET_ID):
                 algorithm_name="random", author="tests", author_email="n/a", code_permalink="tests",
                 ref_min_score=-20.272305, ref_max_score=3234.3,
             )
-    finally:
-        if old is None:
-            os.environ.pop("MINARI_DATASETS_PATH", None)
-        else:
-            os.environ["MINARI_DATASETS_PATH"] = old
     return root / dataset_id

@@ -32,11 +32,12 @@ from ..tasks import Task, get_task
 from .behavior import BatchedPolicy, load_policy, policy_path
 from .resolve import generated_dataset_id, minari_root
 
-__all__ = ["generate_dataset", "collect_episodes"]
+__all__ = ["generate_dataset", "collect_episodes", "using_minari_root"]
 
 
 @contextmanager
-def _minari_path(path: Path):
+def using_minari_root(path: str | os.PathLike):
+    """Point Minari at another datasets root (``MINARI_DATASETS_PATH``) for a block; restored after."""
     old = os.environ.get("MINARI_DATASETS_PATH")
     os.environ["MINARI_DATASETS_PATH"] = str(path)
     try:
@@ -175,7 +176,7 @@ def generate_dataset(
     tmp_root = Path(tempfile.mkdtemp(prefix=".tmp-torchrl_lamo-", dir=root))
     keep = None
     try:
-        with _minari_path(tmp_root):
+        with using_minari_root(tmp_root):
             import warnings
 
             with warnings.catch_warnings():
@@ -220,7 +221,7 @@ def generate_dataset(
             del ds
         # move into place: namespace metadata first, then one rename of the dataset folder
         ns = "/".join(dataset_id.split("/")[:-1])
-        with _minari_path(root):
+        with using_minari_root(root):
             from minari.namespace import create_namespace, list_local_namespaces
 
             if ns and ns not in list_local_namespaces():
