@@ -25,9 +25,16 @@ FLOP conventions (used by every script, written down in the README):
   ``torch.utils.flop_counter``'s formulas over one whole step (forward,
   recomputation and backward as really dispatched).
 
-* **matmul peak**: best of a few large square matmuls (fp32 on CPU, bf16 on CUDA)
-  timed in the same process, right before and right after the row it normalises
-  (the larger of the two is used).
+* **matmul peak**, one per precision (fp32 and bf16): the throughput of the model's
+  *own* GEMMs -- every distinct ``[M, K] @ [K, N]`` of the step (forward, input- and
+  weight-gradient, with their transposes), as recorded by :class:`ModelFlopCounter` --
+  each timed alone, best of a few repeats, combined FLOP-weighted
+  (``sum count * flop / sum count * best_time``), in the same process right before and
+  right after the row it normalises (the larger of the two is used). Each row is reported
+  against the peak of its own precision: on a CPU with AMX-BF16 the bf16 peak is 4-9x
+  the fp32 one, so a bf16 row against an fp32 peak would read > 100% and an fp32 row
+  against a bf16 peak would hide the gap. Attention (SDPA) is not in the mix.
+  ``--peak-shapes square`` restores the former square ``size^3`` product.
 * **contention-adjusted fraction (CPU)**: on a shared CPU the wall-clock fraction is
   biased low (the best peak sample catches a quiet moment, a 30-s step cannot). So
   each row also reports model FLOP per second of the process's *CPU time*
@@ -70,6 +77,12 @@ def _lscpu_model() -> str:
 
 
 def _versions() -> dict:
+    try:
+        from torchrl_lamo._utils.runtime import versions
+
+        return versions()
+    except Exception:  # noqa: BLE001 - the package may be mid-restructure; fall back to __version__
+        pass
     out = {"python": platform.python_version(), "torch": torch.__version__}
     for mod in ("torchrl", "tensordict", "transformers", "peft", "gymnasium", "mujoco"):
         try:
@@ -89,6 +102,7 @@ def machine_info(device: torch.device) -> dict:
         "versions": _versions(),
         "device": str(device),
         "loadavg_start": list(os.getloadavg()),
+        "cpu_bf16": cpu_bf16_support(),
         "threading_env": {k: os.environ.get(k) for k in ("OMP_NUM_THREADS", "OMP_WAIT_POLICY", "MKL_NUM_THREADS",
                                                          "GOMP_SPINCOUNT", "KMP_BLOCKTIME")},
     }
@@ -97,6 +111,41 @@ def machine_info(device: torch.device) -> dict:
         info["cuda"] = torch.version.cuda
         info["gpu_memory_gib"] = round(torch.cuda.get_device_properties(device).total_memory / 2**30, 1)
     return info
+
+
+def cpu_bf16_support() -> dict:
+    """:func:`torchrl_lamo._utils.precision.cpu_bf16_support` (flags read by torch's cpuinfo)."""
+    try:
+        from torchrl_lamo._utils.precision import cpu_bf16_support as f
+
+        return dict(f())
+    except Exception as err:  # noqa: BLE001
+        return {"error": f"{type(err).__name__}: {err}"}
+
+
+def precision_dtype(name: str) -> torch.dtype | None:
+    """``"fp32"`` -> ``None`` (no autocast), ``"bf16"`` -> ``torch.bfloat16``."""
+    return {"fp32": None, "bf16": torch.bfloat16}[name]
+
+
+def precisions_to_run(choice: str | None, device: torch.device) -> list[str]:
+    """The precisions a benchmark runs, in order (the first is mirrored at the top level).
+
+    ``None`` (no ``--precision``): on CPU ``["fp32", "bf16"]`` interleaved when the CPU has
+    native bf16 (AMX-BF16 / AVX512-BF16), else ``["fp32"]``; on CUDA ``["bf16"]`` (the
+    scripts' former CUDA default; ``gpu_check.sh`` is sized for it) or ``["fp32"]``.
+    ``"auto"`` / ``"fp32"`` / ``"bf16"``: that one precision, resolved and checked by
+    :func:`torchrl_lamo._utils.precision.resolve_precision` (``bf16`` where it is not
+    native raises its one-line ``ValueError``).
+    """
+    from torchrl_lamo._utils.precision import precision_name, resolve_precision
+
+    if choice is None:
+        auto = precision_name(resolve_precision("auto", device))
+        if device.type == "cpu":
+            return ["fp32", "bf16"] if auto == "bf16" else ["fp32"]
+        return [auto]
+    return [precision_name(resolve_precision(choice, device))]
 
 
 def command_line() -> str:
@@ -109,12 +158,27 @@ def sync(device: torch.device) -> None:
 
 
 # --------------------------------------------------------------------------- peak
-def matmul_peak(device: torch.device, size: int | None = None, seconds: float = 2.0) -> dict:
-    """Dense matmul throughput: best of repeated ``size x size`` products.
+def _dtype_of(precision: str | torch.dtype | None, device: torch.device) -> torch.dtype:
+    if isinstance(precision, torch.dtype):
+        return precision
+    if precision is None:  # the former default: fp32 on CPU, bf16 on CUDA
+        return torch.float32 if device.type == "cpu" else torch.bfloat16
+    return {"fp32": torch.float32, "bf16": torch.bfloat16}[precision]
 
-    fp32 on CPU, bf16 on CUDA. ``size`` defaults to 2048 (CPU) / 8192 (CUDA).
+
+def matmul_peak(device: torch.device, size: int | None = None, seconds: float = 2.0,
+                precision: str | torch.dtype | None = None, gemms: list | None = None) -> dict:
+    """Dense matmul throughput at ``precision`` (``"fp32"`` / ``"bf16"``).
+
+    With ``gemms`` (:meth:`ModelFlopCounter.gemm_list`: ``(M, K, N, layout, count)``):
+    each distinct GEMM timed alone, best of repeated rounds over all of them for about
+    ``seconds``, combined FLOP-weighted -- the rate the step's matmuls reach at their own
+    shapes. Without: best of repeated ``size x size`` products, ``size`` 2048 (CPU) /
+    8192 (CUDA). ``precision=None`` keeps the former default (fp32 CPU, bf16 CUDA).
     """
-    dtype = torch.float32 if device.type == "cpu" else torch.bfloat16
+    dtype = _dtype_of(precision, device)
+    if gemms:
+        return _gemm_mix_peak(device, dtype, gemms, seconds)
     n = size or (2048 if device.type == "cpu" else 8192)
     g = torch.Generator(device="cpu").manual_seed(0)
     a = torch.randn(n, n, generator=g).to(device=device, dtype=dtype)
@@ -140,6 +204,7 @@ def matmul_peak(device: torch.device, size: int | None = None, seconds: float = 
     times.sort()
     return {
         "dtype": str(dtype).replace("torch.", ""),
+        "shapes": "square",
         "size": n,
         "peak_flops": flop / best,
         "median_flops": flop / times[len(times) // 2],
@@ -149,6 +214,70 @@ def matmul_peak(device: torch.device, size: int | None = None, seconds: float = 
         "peak_flops_per_cpu_s": flop / max(min(cpu_times), 1e-9),
         "loadavg": list(os.getloadavg()),
     }
+
+
+def _gemm_mix_peak(device: torch.device, dtype: torch.dtype, gemms: list, seconds: float,
+                   max_shapes: int = 48) -> dict:
+    # The largest distinct GEMMs by FLOP (the rest is reported as uncovered FLOP).
+    gemms = sorted(gemms, key=lambda g: -2.0 * g[0] * g[1] * g[2] * g[4])
+    total_flop = sum(2.0 * M * K * N * c for M, K, N, _, c in gemms)
+    gemms = gemms[:max_shapes]
+    covered = sum(2.0 * M * K * N * c for M, K, N, _, c in gemms)
+    # One pool of operands (views), so memory is the largest GEMM's, not the sum.
+    n_a = max(M * K for M, K, _, _, _ in gemms)
+    n_b = max(K * N for _, K, N, _, _ in gemms)
+    n_c = max(M * N for M, _, N, _, _ in gemms)
+    g = torch.Generator(device="cpu").manual_seed(0)
+    pa = torch.randn(n_a, generator=g).to(device=device, dtype=dtype)
+    pb = torch.randn(n_b, generator=g).to(device=device, dtype=dtype)
+    pc = torch.empty(n_c, device=device, dtype=dtype)
+
+    def operands(M, K, N, layout):
+        a = pa[: M * K].view(K, M).t() if layout[0] == "t" else pa[: M * K].view(M, K)
+        b = pb[: K * N].view(N, K).t() if layout[1] == "t" else pb[: K * N].view(K, N)
+        return a, b, pc[: M * N].view(M, N)
+
+    ops = [operands(M, K, N, lay) for M, K, N, lay, _ in gemms]
+    reps = 1 if device.type == "cpu" else 10
+    for a, b, c in ops:  # warm-up (oneDNN primitive creation, bf16 packing)
+        torch.mm(a, b, out=c)
+    sync(device)
+    best = [float("inf")] * len(ops)
+    best_cpu = [float("inf")] * len(ops)
+    rounds = 0
+    t_end = time.perf_counter() + seconds
+    while (time.perf_counter() < t_end or rounds < 3) and rounds < 200:
+        for i, (a, b, c) in enumerate(ops):
+            t0, c0 = time.perf_counter(), time.process_time()
+            for _ in range(reps):
+                torch.mm(a, b, out=c)
+            sync(device)
+            best[i] = min(best[i], (time.perf_counter() - t0) / reps)
+            best_cpu[i] = min(best_cpu[i], (time.process_time() - c0) / reps)
+        rounds += 1
+    t_mix = sum(c * t for (*_, c), t in zip(gemms, best))
+    # process_time ticks coarsely (~1 ms on some kernels): floor each at 1 us
+    t_mix_cpu = sum(c * max(t, 1e-6) for (*_, c), t in zip(gemms, best_cpu))
+    per_shape = [{"M": M, "K": K, "N": N, "layout": lay, "count": c, "flop_share": 2.0 * M * K * N * c / total_flop,
+                  "best_flops": 2.0 * M * K * N / t}
+                 for (M, K, N, lay, c), t in zip(gemms[:8], best[:8])]
+    return {
+        "dtype": str(dtype).replace("torch.", ""),
+        "shapes": "model",
+        "distinct_gemms": len(gemms),
+        "flop_covered": covered / total_flop if total_flop else 1.0,
+        "rounds": rounds,
+        "peak_flops": covered / t_mix,
+        "peak_flops_per_cpu_s": covered / t_mix_cpu,
+        "top_gemms": per_shape,
+        "loadavg": list(os.getloadavg()),
+    }
+
+
+def measure_peaks(device: torch.device, precisions: list[str], gemms: list | None, size: int | None,
+                  seconds: float) -> dict[str, dict]:
+    """:func:`matmul_peak` for each precision, one after the other (same moment, same load)."""
+    return {p: matmul_peak(device, size, seconds, precision=p, gemms=gemms) for p in precisions}
 
 
 # --------------------------------------------------------------------------- FLOP counting
@@ -175,6 +304,9 @@ class ModelFlopCounter:
         self.fwd = self.bwd_input = self.bwd_weight = 0.0
         self.attn_fwd = self.attn_bwd = 0.0
         self.by_kind: dict[str, float] = {}
+        # distinct GEMMs actually run, as torch.mm(A[M, K], B[K, N]) with layout "nn" / "nt" / "tn"
+        # ("t": that operand is a transposed view): key (M, K, N, layout) -> calls
+        self.gemms: dict[tuple, int] = {}
         self._on = False
         self._handles = []
         seen = set()
@@ -223,15 +355,31 @@ class ModelFlopCounter:
         f = 2.0 * n * k * m
         self.fwd += f
         total = f
+        # Linear keeps W as [m, k] (y = x W^T), Conv1D as [k, m] (y = x W)
+        stored_out_in = not _is_conv1d(module)
+        self._gemm(n, k, m, "nt" if stored_out_in else "nn")
         if torch.is_grad_enabled():
             if x.requires_grad:
                 self.bwd_input += f
                 total += f
+                self._gemm(n, m, k, "nn" if stored_out_in else "nt")  # dX = dY W (or dY W^T)
             if w.requires_grad:
                 self.bwd_weight += f
                 total += f
+                if stored_out_in:
+                    self._gemm(m, n, k, "tn")  # dW = dY^T X
+                else:
+                    self._gemm(k, n, m, "tn")  # dW = X^T dY
         kind = type(module).__name__
         self.by_kind[kind] = self.by_kind.get(kind, 0.0) + total
+
+    def _gemm(self, M: int, K: int, N: int, layout: str) -> None:
+        key = (int(M), int(K), int(N), layout)
+        self.gemms[key] = self.gemms.get(key, 0) + 1
+
+    def gemm_list(self) -> list[tuple]:
+        """``[(M, K, N, layout, count), ...]``: the counted GEMMs, for :func:`matmul_peak`."""
+        return [(*k, c) for k, c in self.gemms.items()]
 
     @contextmanager
     def active(self):
@@ -244,6 +392,7 @@ class ModelFlopCounter:
     def reset(self):
         self.fwd = self.bwd_input = self.bwd_weight = self.attn_fwd = self.attn_bwd = 0.0
         self.by_kind = {}
+        self.gemms = {}
 
     @property
     def total(self) -> float:

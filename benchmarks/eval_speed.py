@@ -21,7 +21,15 @@ still runs on the whole batch until the last episode ends, and that waste is rep
 Model FLOP per actor call = forward matmuls + attention (``benchmarks/_common.py``),
 counted by hooks on one call at each batch size; FLOP/s is reported over the actor's
 own time and over the whole wall time (which also holds the env steps), against the
-dense-matmul peak measured in the same run.
+matmul peak measured in the same run on the batched call's own GEMM shapes.
+
+Precision (``--precision``, as in ``train_speed.py``): by default, on a CPU with native
+bf16 (AMX-BF16 / AVX512-BF16) the whole comparison runs in fp32 **and** in bf16 autocast:
+the two batched rounds back to back, the sequential episodes interleaved (episode 1 fp32,
+episode 1 bf16, episode 2 fp32, ...), and each precision is reported against the matmul
+peak of its own precision (both peaks measured before and after). Elsewhere one precision
+(CPU: fp32, CUDA: bf16). ``by_precision`` in the JSON holds each one; the top-level
+``batched`` / ``sequential`` / ``speedup`` repeat the first (fp32 when both run).
 
     python benchmarks/eval_speed.py                       # CPU: GPT-2 small, 25-step cap, ~6-9 min
     python benchmarks/eval_speed.py --device cuda --max-steps 1000 --seq-episodes 4
@@ -31,7 +39,6 @@ dense-matmul peak measured in the same run.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import os
 import sys
 import time
@@ -43,6 +50,8 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _common as C  # noqa: E402
+
+from torchrl_lamo._utils.precision import PRECISION_CHOICES, autocast as autocast_ctx  # noqa: E402
 
 
 class _TimedPredict:
@@ -72,7 +81,8 @@ class _TimedPredict:
         self.actor.predict = self.inner
 
 
-def _forward_flop(actor, batch: int, K: int, device) -> float:
+def _forward_flop(actor, batch: int, K: int, device) -> tuple[float, list]:
+    """Model FLOP of one actor call at ``batch`` and its GEMMs (for the model-shape peak)."""
     cfg = actor.config
     counter = C.ModelFlopCounter(actor)
     bb = actor.backbone
@@ -87,7 +97,7 @@ def _forward_flop(actor, batch: int, K: int, device) -> float:
             torch.ones(batch, K, dtype=torch.bool, device=device),
         )
     counter.remove()
-    return counter.total
+    return counter.total, counter.gemm_list()
 
 
 def sequential_episode(actor, env, seed: int, target: float, K: int, scale: float, max_steps: int, device,
@@ -120,6 +130,31 @@ def sequential_episode(actor, env, seed: int, target: float, K: int, scale: floa
     return ret, steps
 
 
+def _batched_round(ev, actor, seeds, timer, n_envs: int, flop_batched: float) -> tuple[dict, list, list]:
+    timer.reset()
+    load0 = os.getloadavg()
+    t0 = time.perf_counter()
+    res = ev.evaluate(actor, round_index=0, seeds=seeds)
+    wall = time.perf_counter() - t0
+    calls, actor_s, actor_cpu = timer.calls, timer.seconds, timer.cpu_seconds
+    lengths = [e["length"] for r in res for e in r["episodes"]]
+    returns = [e["return"] for r in res for e in r["episodes"]]
+    env_steps = int(sum(lengths))
+    d = {
+        "n_envs": n_envs, "wall_s": wall, "env_steps": env_steps, "actor_calls": calls,
+        "actor_s": actor_s, "actor_cpu_s": actor_cpu, "env_and_overhead_s": wall - actor_s,
+        "env_steps_per_s": env_steps / wall,
+        "batch_utilisation": env_steps / max(1, calls * n_envs),
+        "model_flop": calls * flop_batched,
+        "model_flops_wall": calls * flop_batched / wall,
+        "model_flops_actor": calls * flop_batched / max(actor_s, 1e-9),
+        "mean_length": float(np.mean(lengths)), "max_length": int(max(lengths)),
+        "mean_return": float(np.mean(returns)),
+        "loadavg_before": list(load0), "loadavg_after": list(os.getloadavg()),
+    }
+    return d, returns, lengths
+
+
 def main(argv=None) -> dict:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
@@ -134,27 +169,34 @@ def main(argv=None) -> dict:
                    help="sequential episodes actually run (default 4 on CPU, 8 on CUDA; 0 = all)")
     p.add_argument("--context", type=int, default=20)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--fp32", action="store_true", help="no bf16 autocast on CUDA")
+    p.add_argument("--precision", choices=PRECISION_CHOICES, default=None,
+                   help="run only this precision (default: fp32 and bf16 on a CPU with native bf16, "
+                        "fp32 on other CPUs, bf16 on CUDA)")
+    p.add_argument("--fp32", action="store_true", help="same as --precision fp32 (kept for old commands)")
+    p.add_argument("--peak-shapes", choices=("model", "square"), default="model",
+                   help="matmul peak on the batched call's own GEMM shapes (default) or a square --peak-size product")
     p.add_argument("--peak-size", type=int, default=None)
     p.add_argument("--peak-seconds", type=float, default=2.0)
     p.add_argument("--out", default=None, help="JSON path (default benchmarks/results/eval_speed_<device>.json)")
     args = p.parse_args(argv)
 
     from torchrl_lamo import LaMoActor
+    from torchrl_lamo.envs import get_task
     from torchrl_lamo.evaluation import Evaluator, episode_seeds
-    from torchrl_lamo.tasks import get_task
 
     device = torch.device(args.device)
     cpu = device.type == "cpu"
+    try:
+        precs = ["fp32"] if args.fp32 else C.precisions_to_run(args.precision, device)
+    except ValueError as err:
+        raise SystemExit(str(err)) from None
     max_steps = args.max_steps or (25 if cpu else 1000)
     seq_n = args.seq_episodes if args.seq_episodes is not None else (4 if cpu else 8)
-    use_bf16 = device.type == "cuda" and not args.fp32
-    autocast = (lambda: torch.autocast("cuda", dtype=torch.bfloat16)) if use_bf16 else contextlib.nullcontext
     task = get_task(args.task)
     targets = [float(t) for t in args.targets.split(",")]
     out_path = Path(args.out) if args.out else C.RESULTS / f"eval_speed_{device.type}.json"
     result = {"benchmark": "eval_speed", "command": C.command_line(), "args": vars(args),
-              "machine": C.machine_info(device), "max_steps": max_steps}
+              "machine": C.machine_info(device), "max_steps": max_steps, "precisions": precs}
 
     env0 = gym.make(task.env_id)
     obs_dim, act_dim = env0.observation_space.shape[0], env0.action_space.shape[0]
@@ -166,44 +208,38 @@ def main(argv=None) -> dict:
     actor.eval()
     K = args.context
     n_envs = len(targets) * args.episodes
-    flop_batched = _forward_flop(actor, n_envs, K, device)
-    flop_one = _forward_flop(actor, 1, K, device)
+    flop_batched, gemms_batched = _forward_flop(actor, n_envs, K, device)
+    flop_one, _ = _forward_flop(actor, 1, K, device)
+    gemms = gemms_batched if args.peak_shapes == "model" else None
+    for prec in precs:  # one untimed call per precision and batch size (oneDNN primitives, bf16 reorders)
+        for n in (n_envs, 1):
+            with torch.no_grad(), autocast_ctx(C.precision_dtype(prec), device):
+                actor.predict(torch.zeros(n, K, 1, device=device), torch.zeros(n, K, obs_dim, device=device),
+                              torch.zeros(n, K, act_dim, device=device),
+                              torch.zeros(n, K, dtype=torch.long, device=device),
+                              torch.ones(n, K, dtype=torch.bool, device=device))
     result["actor"] = {"backbone": args.backbone, "pretrained": args.pretrained, "params": actor.parameter_counts(),
                        "context_len": K, "tokens_per_call_per_env": 3 * K,
                        "model_flop_per_call": {"batched": flop_batched, "batch1": flop_one}}
 
-    # ---------------------------------------------------------------- batched round
+    # ---------------------------------------------------------------- batched rounds, one per precision
     ev = Evaluator(task, targets=targets, episodes=args.episodes, context_len=K, max_episode_steps=max_steps,
-                   seed=args.seed, device=device, autocast_dtype=torch.bfloat16 if use_bf16 else None)
+                   seed=args.seed, device=device, autocast_dtype=None)
     seeds = episode_seeds(args.seed, 0, args.episodes)
     ev._seed_table[:] = [int(s) for s in seeds] * len(targets)
     _, env = ev._policy_and_env(actor)
     env.reset()  # start the sub-envs before timing
-    peak_before = C.matmul_peak(device, args.peak_size, args.peak_seconds)
+    peaks_before = C.measure_peaks(device, precs, gemms, args.peak_size, args.peak_seconds)
     timer = _TimedPredict(actor, device)
-    load0 = os.getloadavg()
-    t0 = time.perf_counter()
-    res = ev.evaluate(actor, round_index=0, seeds=seeds)
-    batched_wall = time.perf_counter() - t0
-    b_calls, b_actor_s, b_actor_cpu = timer.calls, timer.seconds, timer.cpu_seconds
-    lengths = [e["length"] for r in res for e in r["episodes"]]
-    returns = [e["return"] for r in res for e in r["episodes"]]
-    env_steps = int(sum(lengths))
+    batched, b_returns, b_lengths = {}, {}, {}
+    for prec in precs:
+        ev.autocast_dtype = C.precision_dtype(prec)
+        batched[prec], b_returns[prec], b_lengths[prec] = _batched_round(ev, actor, seeds, timer, n_envs, flop_batched)
+        b = batched[prec]
+        print(f"[eval_speed] batched {prec}: {b['env_steps']} env steps in {b['wall_s']:.1f} s "
+              f"({b['env_steps_per_s']:.1f}/s), {b['actor_calls']} actor calls at batch {n_envs}, "
+              f"actor {b['actor_s']:.1f} s", flush=True)
     ev.close()
-    batched = {
-        "n_envs": n_envs, "wall_s": batched_wall, "env_steps": env_steps, "actor_calls": b_calls,
-        "actor_s": b_actor_s, "actor_cpu_s": b_actor_cpu, "env_and_overhead_s": batched_wall - b_actor_s,
-        "env_steps_per_s": env_steps / batched_wall,
-        "batch_utilisation": env_steps / max(1, b_calls * n_envs),
-        "model_flop": b_calls * flop_batched,
-        "model_flops_wall": b_calls * flop_batched / batched_wall,
-        "model_flops_actor": b_calls * flop_batched / max(b_actor_s, 1e-9),
-        "mean_length": float(np.mean(lengths)), "max_length": int(max(lengths)),
-        "loadavg_before": list(load0), "loadavg_after": list(os.getloadavg()),
-    }
-    print(f"[eval_speed] batched: {env_steps} env steps in {batched_wall:.1f} s "
-          f"({batched['env_steps_per_s']:.1f}/s), {b_calls} actor calls at batch {n_envs}, "
-          f"actor {b_actor_s:.1f} s", flush=True)
 
     # ---------------------------------------------------------------- sequential (reference protocol)
     # Episode i of the batched layout: target i // episodes, seed seeds[i % episodes].
@@ -211,59 +247,89 @@ def main(argv=None) -> dict:
     if seq_n and seq_n < n_envs:
         # spread over the targets: first the first episode of each target, then the second ...
         order = sorted(order, key=lambda i: (i % args.episodes, i // args.episodes))[:seq_n]
-    timer.reset()
     env1 = gym.make(task.env_id)
+    acc = {prec: {"wall_s": 0.0, "actor_calls": 0, "actor_s": 0.0, "actor_cpu_s": 0.0, "episodes": []} for prec in precs}
     load0 = os.getloadavg()
-    t0 = time.perf_counter()
-    seq_eps = []
     for i in order:
         tgt, sd = targets[i // args.episodes], seeds[i % args.episodes]
-        r, n = sequential_episode(actor, env1, sd, tgt, K, ev.return_scale, max_steps, device, low, high, autocast)
-        seq_eps.append({"index": i, "target": tgt, "seed": sd, "return": r, "length": n,
-                        "batched_return": returns[i], "batched_length": lengths[i]})
-    seq_wall = time.perf_counter() - t0
+        for prec in precs:  # interleaved: the same episode in each precision, back to back
+            dtype = C.precision_dtype(prec)
+            timer.reset()
+            t0 = time.perf_counter()
+            r, n = sequential_episode(actor, env1, sd, tgt, K, ev.return_scale, max_steps, device, low, high,
+                                      lambda: autocast_ctx(dtype, device))
+            a = acc[prec]
+            a["wall_s"] += time.perf_counter() - t0
+            a["actor_calls"] += timer.calls
+            a["actor_s"] += timer.seconds
+            a["actor_cpu_s"] += timer.cpu_seconds
+            a["episodes"].append({"index": i, "target": tgt, "seed": sd, "return": r, "length": n,
+                                  "batched_return": b_returns[prec][i], "batched_length": b_lengths[prec][i]})
+    load1 = os.getloadavg()
     timer.restore()
-    seq_steps = sum(e["length"] for e in seq_eps)
-    seq_rate = seq_steps / seq_wall
+    peaks_after = C.measure_peaks(device, precs, gemms, args.peak_size, args.peak_seconds)
     extrapolated = len(order) < n_envs
-    seq = {
-        "episodes_run": len(order), "episodes_in_round": n_envs, "extrapolated": extrapolated,
-        "wall_s": seq_wall, "env_steps": seq_steps, "actor_calls": timer.calls, "actor_s": timer.seconds,
-        "actor_cpu_s": timer.cpu_seconds,
-        "env_steps_per_s": seq_rate,
-        "round_wall_s_estimate": env_steps / seq_rate,
-        "model_flops_wall": timer.calls * flop_one / seq_wall,
-        "model_flops_actor": timer.calls * flop_one / max(timer.seconds, 1e-9),
-        "ms_per_actor_call": 1000 * timer.seconds / max(1, timer.calls),
-        "episodes": seq_eps,
-        "max_abs_return_diff_vs_batched": max(abs(e["return"] - e["batched_return"]) for e in seq_eps),
-        "lengths_equal_batched": all(e["length"] == e["batched_length"] for e in seq_eps),
-        "loadavg_before": list(load0), "loadavg_after": list(os.getloadavg()),
-    }
-    peak_after = C.matmul_peak(device, args.peak_size, args.peak_seconds)
-    peak = max(peak_before["peak_flops"], peak_after["peak_flops"])
-    peak_cpu = max(peak_before["peak_flops_per_cpu_s"], peak_after["peak_flops_per_cpu_s"])
-    for d, per_call in ((batched, flop_batched), (seq, flop_one)):
-        d["fraction_of_peak_wall"] = d["model_flops_wall"] / peak
-        d["fraction_of_peak_actor"] = d["model_flops_actor"] / peak
-        if cpu:  # contention-adjusted: FLOP per CPU-second of the actor calls vs the matmul's
-            d["fraction_of_peak_actor_cpu_time"] = d["actor_calls"] * per_call / max(d["actor_cpu_s"], 1e-9) / peak_cpu
-    if cpu:
-        # the same ratio in CPU time: what the speedup would be if both modes got the same core share
-        result["speedup_cpu_time_actor"] = ((batched["actor_calls"] * flop_batched / max(batched["actor_cpu_s"], 1e-9))
-                                            / (seq["actor_calls"] * flop_one / max(seq["actor_cpu_s"], 1e-9)))
-    result.update(
-        batched=batched, sequential=seq, matmul_peak_before=peak_before, matmul_peak_after=peak_after,
-        matmul_peak_flops=peak, speedup=batched["env_steps_per_s"] / seq_rate,
-        note=("sequential rate measured on %d of %d episodes and extrapolated to the round" % (len(order), n_envs))
-        if extrapolated else "all episodes run sequentially",
-        loadavg_end=list(os.getloadavg()),
-    )
-    print(f"[eval_speed] sequential: {seq_steps} env steps in {seq_wall:.1f} s ({seq_rate:.2f}/s, "
-          f"{seq['ms_per_actor_call']:.1f} ms/call) on {len(order)} episodes; speedup {result['speedup']:.2f}x; "
-          f"batched actor at {100 * batched['fraction_of_peak_actor']:.1f}% of {C.fmt_flops(peak)}FLOP/s "
-          f"({100 * batched['fraction_of_peak_wall']:.1f}% over the wall), batch-1 actor at "
-          f"{100 * seq['fraction_of_peak_actor']:.1f}%", flush=True)
+
+    by = {}
+    for prec in precs:
+        a, b = acc[prec], batched[prec]
+        seq_steps = sum(e["length"] for e in a["episodes"])
+        seq_rate = seq_steps / a["wall_s"]
+        seq = {
+            "episodes_run": len(order), "episodes_in_round": n_envs, "extrapolated": extrapolated,
+            "wall_s": a["wall_s"], "env_steps": seq_steps, "actor_calls": a["actor_calls"], "actor_s": a["actor_s"],
+            "actor_cpu_s": a["actor_cpu_s"],
+            "env_steps_per_s": seq_rate,
+            "round_wall_s_estimate": b["env_steps"] / seq_rate,
+            "model_flops_wall": a["actor_calls"] * flop_one / a["wall_s"],
+            "model_flops_actor": a["actor_calls"] * flop_one / max(a["actor_s"], 1e-9),
+            "ms_per_actor_call": 1000 * a["actor_s"] / max(1, a["actor_calls"]),
+            "episodes": a["episodes"],
+            "max_abs_return_diff_vs_batched": max(abs(e["return"] - e["batched_return"]) for e in a["episodes"]),
+            "lengths_equal_batched": all(e["length"] == e["batched_length"] for e in a["episodes"]),
+            "loadavg_before": list(load0), "loadavg_after": list(load1),
+        }
+        pb, pa = peaks_before[prec], peaks_after[prec]
+        peak = max(pb["peak_flops"], pa["peak_flops"])
+        peak_cpu = max(pb["peak_flops_per_cpu_s"], pa["peak_flops_per_cpu_s"])
+        for d, per_call in ((b, flop_batched), (seq, flop_one)):
+            d["fraction_of_peak_wall"] = d["model_flops_wall"] / peak
+            d["fraction_of_peak_actor"] = d["model_flops_actor"] / peak
+            if cpu:  # contention-adjusted: FLOP per CPU-second of the actor calls vs the matmul's
+                d["fraction_of_peak_actor_cpu_time"] = (d["actor_calls"] * per_call / max(d["actor_cpu_s"], 1e-9)
+                                                        / peak_cpu)
+        entry = {"precision": prec, "batched": b, "sequential": seq, "matmul_peak_before": pb,
+                 "matmul_peak_after": pa, "matmul_peak_flops": peak, "speedup": b["env_steps_per_s"] / seq_rate}
+        if cpu:
+            # the same ratio in CPU time: what the speedup would be if both modes got the same core share
+            entry["speedup_cpu_time_actor"] = ((b["actor_calls"] * flop_batched / max(b["actor_cpu_s"], 1e-9))
+                                               / (seq["actor_calls"] * flop_one / max(seq["actor_cpu_s"], 1e-9)))
+        by[prec] = entry
+    result.update({k: v for k, v in by[precs[0]].items() if k != "precision"})  # first precision at the top level
+    result["by_precision"] = by
+    if "fp32" in by and "bf16" in by:
+        f, h = by["fp32"], by["bf16"]
+        result["bf16_vs_fp32"] = {
+            "batched_env_steps_speedup": h["batched"]["env_steps_per_s"] / f["batched"]["env_steps_per_s"],
+            "batched_actor_speedup": f["batched"]["actor_s"] / max(h["batched"]["actor_s"], 1e-9),
+            "batch1_call_speedup": f["sequential"]["ms_per_actor_call"] / max(h["sequential"]["ms_per_actor_call"], 1e-9),
+            "matmul_peak_ratio": h["matmul_peak_flops"] / f["matmul_peak_flops"],
+            "max_abs_batched_return_diff": max(abs(x - y) for x, y in zip(b_returns["fp32"], b_returns["bf16"])),
+        }
+    result["note"] = (("sequential rate measured on %d of %d episodes and extrapolated to the round" % (len(order), n_envs))
+                      if extrapolated else "all episodes run sequentially")
+    result["loadavg_end"] = list(os.getloadavg())
+    for prec, e in by.items():
+        b, seq = e["batched"], e["sequential"]
+        print(f"[eval_speed] {prec} sequential: {seq['env_steps']} env steps in {seq['wall_s']:.1f} s "
+              f"({seq['env_steps_per_s']:.2f}/s, {seq['ms_per_actor_call']:.1f} ms/call) on {len(order)} episodes; "
+              f"speedup {e['speedup']:.2f}x; batched actor at {100 * b['fraction_of_peak_actor']:.1f}% of the {prec} peak "
+              f"{C.fmt_flops(e['matmul_peak_flops'])}FLOP/s ({100 * b['fraction_of_peak_wall']:.1f}% over the wall), "
+              f"batch-1 actor at {100 * seq['fraction_of_peak_actor']:.1f}%", flush=True)
+    if "bf16_vs_fp32" in result:
+        v = result["bf16_vs_fp32"]
+        print(f"[eval_speed] bf16 vs fp32: batched actor {v['batched_actor_speedup']:.2f}x, batch-1 call "
+              f"{v['batch1_call_speedup']:.2f}x, matmul peak {v['matmul_peak_ratio']:.2f}x", flush=True)
     C.write_json(out_path, result)
     write_markdown(result, out_path.with_suffix(".md"))
     print(f"[eval_speed] wrote {out_path}")
@@ -271,7 +337,8 @@ def main(argv=None) -> dict:
 
 
 def write_markdown(r: dict, path: Path) -> None:
-    m, b, s = r["machine"], r["batched"], r["sequential"]
+    m = r["machine"]
+    b0 = r["batched"]
     lines = [
         "# Evaluation speed",
         "",
@@ -279,34 +346,48 @@ def write_markdown(r: dict, path: Path) -> None:
         "- versions: " + ", ".join(f"{k} {v}" for k, v in m["versions"].items()),
         f"- command: `{r['command']}`",
         f"- load average at start {m['loadavg_start']}, at end {r['loadavg_end']}",
+        f"- CPU bf16 features: {m.get('cpu_bf16')}",
         f"- actor: {r['actor']['backbone']} (pretrained={r['actor']['pretrained']}), K={r['actor']['context_len']}; "
-        f"{b['n_envs']} episodes ({r['args']['episodes']} x {len(r['args']['targets'].split(','))} targets), "
+        f"{b0['n_envs']} episodes ({r['args']['episodes']} x {len(r['args']['targets'].split(','))} targets), "
         f"cap {r['max_steps']} steps; {r['note']}",
+        f"- precisions {r.get('precisions', ['fp32'])}; each against the matmul peak of its own precision, measured on "
+        f"the batched call's GEMM shapes (`--peak-shapes {r['args'].get('peak_shapes', 'square')}`)",
         "",
-        "| mode | env steps | wall (s) | env steps/s | actor calls | ms/call | actor share of wall | "
-        "model FLOP/s (actor) | % of peak (actor) | % of peak (wall) | % of peak (actor, CPU-time adjusted) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| mode | precision | env steps | wall (s) | env steps/s | actor calls | ms/call | actor share of wall | "
+        "model FLOP/s (actor) | matmul peak (own precision) | % of peak (actor) | % of peak (wall) | "
+        "% of peak (actor, CPU-time adjusted) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
-    for name, d in (("batched (ours)", b), ("sequential batch 1 (reference)", s)):
+    by = r.get("by_precision") or {"fp32": r}
+    for name, key in (("batched (ours)", "batched"), ("sequential batch 1 (reference)", "sequential")):
+        for prec, e in by.items():
+            d = e[key]
+            lines.append(
+                f"| {name} | {prec} | {d['env_steps']} | {d['wall_s']:.2f} | {d['env_steps_per_s']:.2f} | "
+                f"{d['actor_calls']} | {1000 * d['actor_s'] / max(1, d['actor_calls']):.1f} | "
+                f"{100 * d['actor_s'] / d['wall_s']:.0f}% | {C.fmt_flops(d['model_flops_actor'])} | "
+                f"{C.fmt_flops(e['matmul_peak_flops'])} | {100 * d['fraction_of_peak_actor']:.1f}% | "
+                f"{100 * d['fraction_of_peak_wall']:.1f}% | "
+                + (f"{100 * d['fraction_of_peak_actor_cpu_time']:.1f}% |" if "fraction_of_peak_actor_cpu_time" in d
+                   else "- |")
+            )
+    lines.append("")
+    for prec, e in by.items():
+        b, s = e["batched"], e["sequential"]
         lines.append(
-            f"| {name} | {d['env_steps']} | {d['wall_s']:.2f} | {d['env_steps_per_s']:.2f} | {d['actor_calls']} | "
-            f"{1000 * d['actor_s'] / max(1, d['actor_calls']):.1f} | {100 * d['actor_s'] / d['wall_s']:.0f}% | "
-            f"{C.fmt_flops(d['model_flops_actor'])} | {100 * d['fraction_of_peak_actor']:.1f}% | "
-            f"{100 * d['fraction_of_peak_wall']:.1f}% | "
-            + (f"{100 * d['fraction_of_peak_actor_cpu_time']:.1f}% |" if "fraction_of_peak_actor_cpu_time" in d else "- |")
+            f"- **{prec}: speedup (env steps/s, batched / sequential) {e['speedup']:.2f}x**"
+            + (f" ({e['speedup_cpu_time_actor']:.2f}x in actor FLOP per CPU-second)" if "speedup_cpu_time_actor" in e
+               else "")
+            + f"; matmul peak {C.fmt_flops(e['matmul_peak_flops'])}FLOP/s ({e['matmul_peak_before']['dtype']}); "
+            f"batch utilisation {100 * b['batch_utilisation']:.0f}%; sequential vs batched returns max |diff| "
+            f"{s['max_abs_return_diff_vs_batched']:.3g}, lengths equal: {s['lengths_equal_batched']}."
         )
-    lines += [
-        "",
-        f"**Speedup (env steps/s, batched / sequential): {r['speedup']:.2f}x**; matmul peak "
-        f"{C.fmt_flops(r['matmul_peak_flops'])}FLOP/s ({r['matmul_peak_before']['dtype']}); batch utilisation "
-        f"{100 * b['batch_utilisation']:.0f}% (finished episodes still ride along until the last one ends); "
-        f"sequential vs batched returns max |diff| {s['max_abs_return_diff_vs_batched']:.3g}, "
-        f"lengths equal: {s['lengths_equal_batched']}.",
-        "",
-    ]
-    if "speedup_cpu_time_actor" in r:
-        lines += [f"Actor throughput ratio in FLOP per CPU-second (contention-adjusted): "
-                  f"{r['speedup_cpu_time_actor']:.2f}x.", ""]
+    if "bf16_vs_fp32" in r:
+        v = r["bf16_vs_fp32"]
+        lines.append(f"- bf16 vs fp32: batched actor time {v['batched_actor_speedup']:.2f}x faster, batch-1 call "
+                     f"{v['batch1_call_speedup']:.2f}x, matmul peak {v['matmul_peak_ratio']:.2f}x; batched returns "
+                     f"max |fp32 - bf16| {v['max_abs_batched_return_diff']:.3g}.")
+    lines += ["", "Finished episodes still ride along in the batch until the last one ends (batch utilisation).", ""]
     path.write_text("\n".join(lines))
 
 

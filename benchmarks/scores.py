@@ -80,7 +80,7 @@ def make_smoke_dataset(root: Path, task: str = "hopper", n_episodes: int = 12, s
     import numpy as np
     from minari.data_collector import EpisodeBuffer
 
-    from torchrl_lamo.tasks import get_task
+    from torchrl_lamo.envs import get_task
 
     t = get_task(task)
     dataset_id = f"torchrl_lamo/{t.name}/medium-v0"
@@ -141,7 +141,7 @@ def _wait_for_dataset(name: str, wait_s: float) -> None:
 
 def _has_checkpoint(run_dir: Path) -> bool:
     try:
-        from torchrl_lamo.training import STATE, WEIGHTS
+        from torchrl_lamo.trainer.run_dir import STATE, WEIGHTS
     except ImportError:
         return False
     return (run_dir / STATE).exists() and (run_dir / WEIGHTS).exists()

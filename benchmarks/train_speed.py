@@ -22,10 +22,21 @@ has its own benchmark in the datasets issue). A step = zero_grad, forward, backw
 global grad-norm clip 0.25 and AdamW (lr 1e-4, wd 1e-5, eps 1e-6), as in the paper.
 
 Each row runs in its own subprocess (clean peak-RSS per row), measures the matmul
-peak right before its timed steps, and is reported also as a ratio to the reference
-row (``--reference``) of the same run. FLOP conventions: see ``benchmarks/_common.py``.
+peaks right before and after its timed steps, and is reported also as a ratio to the
+reference row (``--reference``) of the same run. FLOP conventions: see ``benchmarks/_common.py``.
 
-    python benchmarks/train_speed.py                        # CPU, default rows, ~6-8 min
+Precision (``--precision``): by default, on a CPU with native bf16 (AMX-BF16 or
+AVX512-BF16) every row runs **both** fp32 and bf16 autocast in the same worker, their
+timed steps interleaved (fp32, bf16, fp32, bf16, ...) so both see the same load, and each
+is reported against the matmul peak *of its own precision*, measured on the row's own
+GEMM shapes (``--peak-shapes model``) right beside it. Without native bf16 the CPU runs
+fp32 only; CUDA runs bf16 autocast only (the former default). ``--precision
+auto|fp32|bf16`` runs that one precision (``bf16`` where it is not native: an error).
+Master weights, gradients and AdamW stay fp32; the loss terms are ``.float()``-ed.
+In the JSON, ``by_precision`` holds each precision's figures; the row's top-level timing
+fields repeat the first precision's (fp32 when both run), as older readers expect.
+
+    python benchmarks/train_speed.py                        # CPU, default rows, fp32 + bf16, ~10-14 min
     python benchmarks/train_speed.py --device cuda --steps 20 --warmup 3
     python benchmarks/train_speed.py --tiny --steps 1 --in-process --out /tmp/t.json  # seconds
 """
@@ -33,6 +44,7 @@ row (``--reference``) of the same run. FLOP conventions: see ``benchmarks/_commo
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import os
 import statistics
@@ -45,6 +57,8 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _common as C  # noqa: E402
+
+from torchrl_lamo._utils.precision import PRECISION_CHOICES, autocast  # noqa: E402
 
 ALL_ROWS = ["lamo-gpt2-lm", "lamo-gpt2", "lamo-smollm2", "lamo-smollm2-lm", "dt-paper", "torchrl-dt",
             "torchrl-dt-default"]
@@ -108,12 +122,17 @@ class _Row:
                 spec["backbone"], obs_dim=OBS_DIM, act_dim=ACT_DIM, pretrained=spec["pretrained"],
                 finetune=spec["finetune"], mlp_embedding=spec["mlp"], seed=seed,
             ).to(device)
-            self.loss = LaMoLoss(self.actor, lm_weight=spec["lm"])
             bb = self.actor.backbone
             lmcfg = bb.lm.config
             self.vocab = lmcfg.vocab_size
             max_pos = getattr(lmcfg, "n_positions", None) or getattr(lmcfg, "max_position_embeddings", 1024)
             self.lm_len = min(args.lm_len, max_pos)
+            lm_batches = None
+            if spec["lm"]:  # one fixed token batch, drawn by the loss at every step
+                g = torch.Generator().manual_seed(1)
+                ids = torch.randint(0, self.vocab, (args.lm_batch, self.lm_len), generator=g).to(device)
+                lm_batches = itertools.repeat(ids)
+            self.loss = LaMoLoss(self.actor, lm_weight=spec["lm"], language_batches=lm_batches)
             self.counter = C.ModelFlopCounter(self.actor)
             n_heads = lmcfg.num_attention_heads
             head_dim = getattr(lmcfg, "head_dim", None) or lmcfg.hidden_size // n_heads
@@ -156,20 +175,16 @@ class _Row:
         self.build_s = time.perf_counter() - t0
         self.opt = torch.optim.AdamW(self.trainable, lr=1e-4, weight_decay=1e-5, eps=1e-6)
         self.batch = _synthetic_batch(args.batch, args.context, device)
-        self.autocast = device.type == "cuda" and not args.fp32
-        g = torch.Generator().manual_seed(1)
-        self.lm_ids = None
-        if spec["lm"]:
-            self.lm_ids = torch.randint(0, self.vocab, (args.lm_batch, self.lm_len), generator=g).to(device)
         self.module.train()
 
-    def forward(self):
-        ctx = torch.autocast("cuda", dtype=torch.bfloat16) if self.autocast else _null()
-        with ctx:
+    def forward(self, precision: str = "fp32"):
+        # Under autocast the matmuls run in bf16 on fp32 master weights; the loss terms are
+        # made fp32 here (LaMoLoss's hand-written MSE stays bf16 under CPU autocast).
+        with autocast(C.precision_dtype(precision), self.device):
             if self.spec["kind"] == "lamo":
-                out = self.loss(self.batch, language_input_ids=self.lm_ids)
-                return out["loss_action"] + out["loss_language"]
-            return self.loss(self.batch)["loss"]
+                out = self.loss(self.batch)
+                return out["loss_action"].float() + out["loss_language"].float()
+            return self.loss(self.batch)["loss"].float()
 
     def backward_step(self, loss):
         loss.backward()
@@ -177,16 +192,14 @@ class _Row:
         self.opt.step()
         self.opt.zero_grad(set_to_none=True)
 
-    def step(self):
-        self.backward_step(self.forward())
+    def step(self, precision: str = "fp32"):
+        self.backward_step(self.forward(precision))
 
 
-class _null:
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *a):
-        return False
+def _precisions(args, device) -> list[str]:
+    if args.fp32:
+        return ["fp32"]
+    return C.precisions_to_run(args.precision, device)
 
 
 def run_row(name: str, args) -> dict:
@@ -196,6 +209,7 @@ def run_row(name: str, args) -> dict:
     if device.type == "cuda":
         torch.backends.cuda.matmul.allow_tf32 = True
         torch.backends.cudnn.allow_tf32 = True
+    precs = _precisions(args, device)
     mon = C.RSSMonitor() if device.type == "cpu" else None
     row = _Row(name, args, device)
     if mon:
@@ -203,11 +217,11 @@ def run_row(name: str, args) -> dict:
     if device.type == "cuda":
         torch.cuda.reset_peak_memory_stats(device)
 
-    # Warm-up step 1: model FLOP by hooks (forward only; backward outside the counter),
-    # executed FLOP by FlopCounterMode over the whole step.
+    # Warm-up step 1 (first precision): model FLOP and the GEMM shapes by hooks (forward
+    # only; backward outside the counter), executed FLOP by a dispatch mode over the whole step.
     def counted_step():
         with row.counter.active():
-            loss = row.forward()
+            loss = row.forward(precs[0])
         row.backward_step(loss)
 
     t0 = time.perf_counter()
@@ -219,27 +233,64 @@ def run_row(name: str, args) -> dict:
     C.sync(device)
     first_step_s = time.perf_counter() - t0
     model_flop = row.counter.summary()
+    gemms = row.counter.gemm_list() if args.peak_shapes == "model" else None
     row.counter.remove()
-    for _ in range(max(0, args.warmup - 1)):
-        row.step()
+    for p in precs:  # every precision gets >= 1 untimed step (autocast caches, oneDNN primitives)
+        for _ in range(max(0, args.warmup - 1) if p == precs[0] else max(1, args.warmup)):
+            row.step(p)
     C.sync(device)
 
-    peak_before = C.matmul_peak(device, args.peak_size, args.peak_seconds)
+    peaks_before = C.measure_peaks(device, precs, gemms, args.peak_size, args.peak_seconds)
     load_before = os.getloadavg()
-    times, cpu_times = [], []
+    times = {p: [] for p in precs}
+    cpu_times = {p: [] for p in precs}
+    step_mem = {p: 0 for p in precs}
+    rss_high = mon.peak if mon else 0
     for _ in range(args.steps):
-        t0, c0 = time.perf_counter(), time.process_time()
-        row.step()
-        C.sync(device)
-        times.append(time.perf_counter() - t0)
-        cpu_times.append(time.process_time() - c0)
+        for p in precs:  # interleaved: fp32, bf16, fp32, bf16, ...
+            if mon:
+                rss_high = max(rss_high, mon.peak)
+                mon.reset()
+            else:
+                torch.cuda.reset_peak_memory_stats(device)
+            t0, c0 = time.perf_counter(), time.process_time()
+            row.step(p)
+            C.sync(device)
+            times[p].append(time.perf_counter() - t0)
+            cpu_times[p].append(time.process_time() - c0)
+            step_mem[p] = max(step_mem[p], mon.peak if mon else torch.cuda.max_memory_allocated(device))
     load_after = os.getloadavg()
-    peak_after = C.matmul_peak(device, args.peak_size, args.peak_seconds)
+    peaks_after = C.measure_peaks(device, precs, gemms, args.peak_size, args.peak_seconds)
 
-    peak = max(peak_before["peak_flops"], peak_after["peak_flops"])
-    step_s = statistics.median(times)
     B, K = args.batch, args.context
-    achieved = model_flop["total"] / step_s
+    per = {}
+    for p in precs:
+        pb, pa = peaks_before[p], peaks_after[p]
+        peak = max(pb["peak_flops"], pa["peak_flops"])
+        step_s = statistics.median(times[p])
+        achieved = model_flop["total"] / step_s
+        d = {
+            "precision": p,
+            "autocast_dtype": str(C.precision_dtype(p)).replace("torch.", "") if C.precision_dtype(p) else None,
+            "step_times_s": times[p],
+            "step_s": step_s,
+            "steps_per_s": 1.0 / step_s,
+            "samples_per_s": B / step_s,
+            "achieved_model_flops": achieved,
+            "matmul_peak_before": pb,
+            "matmul_peak_after": pa,
+            "matmul_peak_flops": peak,
+            "fraction_of_peak": achieved / peak,
+            "step_cpu_times_s": cpu_times[p],
+            "step_peak_memory_bytes": step_mem[p],
+        }
+        if device.type == "cpu":
+            cpu_step = statistics.median(cpu_times[p])
+            peak_cpu = max(pb["peak_flops_per_cpu_s"], pa["peak_flops_per_cpu_s"])
+            d["model_flop_per_cpu_s"] = model_flop["total"] / cpu_step
+            d["fraction_of_peak_cpu_time"] = d["model_flop_per_cpu_s"] / peak_cpu
+            d["cpu_share"] = cpu_step / (step_s * torch.get_num_threads())
+        per[p] = d
     out = {
         "row": name,
         "spec": row.extra,
@@ -249,36 +300,36 @@ def run_row(name: str, args) -> dict:
         "tokens_per_step_rl": B * 3 * K,
         "build_s": round(row.build_s, 3),
         "first_step_s": first_step_s,
-        "step_times_s": times,
-        "step_s": step_s,
-        "steps_per_s": 1.0 / step_s,
-        "samples_per_s": B / step_s,
+        "first_step_precision": precs[0],
         "model_flop_per_step": model_flop,
         "executed_flop_per_step": executed,
         "recompute_overhead": (executed / model_flop["total"] - 1.0) if executed else None,
-        "achieved_model_flops": achieved,
-        "matmul_peak_before": peak_before,
-        "matmul_peak_after": peak_after,
-        "matmul_peak_flops": peak,
-        "fraction_of_peak": achieved / peak,
-        "step_cpu_times_s": cpu_times,
+        "peak_shapes": args.peak_shapes,
         "torch_threads": torch.get_num_threads(),
         "loadavg_before": list(load_before),
         "loadavg_after": list(load_after),
+        "precisions": precs,
+        "by_precision": per,
     }
-    if device.type == "cpu":
-        cpu_step = statistics.median(cpu_times)
-        peak_cpu = max(peak_before["peak_flops_per_cpu_s"], peak_after["peak_flops_per_cpu_s"])
-        out["model_flop_per_cpu_s"] = model_flop["total"] / cpu_step
-        out["fraction_of_peak_cpu_time"] = out["model_flop_per_cpu_s"] / peak_cpu
-        out["cpu_share"] = cpu_step / (step_s * torch.get_num_threads())
+    out.update(per[precs[0]])  # the first precision's figures at the top level (older readers)
+    if "fp32" in per and "bf16" in per:
+        f, b = per["fp32"], per["bf16"]
+        out["bf16_vs_fp32"] = {
+            "step_speedup": f["step_s"] / b["step_s"],
+            "matmul_peak_ratio": b["matmul_peak_flops"] / f["matmul_peak_flops"],
+            **({"cpu_time_speedup": statistics.median(f["step_cpu_times_s"]) / statistics.median(b["step_cpu_times_s"])}
+               if device.type == "cpu" else {}),
+        }
     if mon:
         out["memory"] = mon.stop()
+        out["memory"]["rss_peak_bytes"] = max(rss_high, out["memory"]["rss_peak_bytes"])
         out["peak_memory_bytes"] = out["memory"]["rss_peak_bytes"]
-        out["memory_kind"] = "process RSS high-water (sampled every 20 ms, includes the model and torch runtime)"
+        out["memory_kind"] = ("process RSS high-water (sampled every 20 ms, includes the model and torch runtime"
+                              + (", over all interleaved precisions; by_precision has each one's timed-step high-water"
+                                 if len(precs) > 1 else "") + ")")
     else:
-        out["peak_memory_bytes"] = torch.cuda.max_memory_allocated(device)
-        out["memory_kind"] = "torch.cuda.max_memory_allocated after model build"
+        out["peak_memory_bytes"] = max(step_mem.values())
+        out["memory_kind"] = "torch.cuda.max_memory_allocated over the timed steps (by_precision: each precision's)"
     return out
 
 
@@ -287,7 +338,9 @@ def _worker_args(args, row: str) -> list[str]:
     cmd = [sys.executable, str(Path(__file__).resolve()), "--_worker", row, "--device", args.device,
            "--steps", str(args.steps), "--warmup", str(args.warmup), "--batch", str(args.batch),
            "--context", str(args.context), "--lm-batch", str(args.lm_batch), "--lm-len", str(args.lm_len),
-           "--peak-seconds", str(args.peak_seconds)]
+           "--peak-seconds", str(args.peak_seconds), "--peak-shapes", args.peak_shapes]
+    if args.precision:
+        cmd += ["--precision", args.precision]
     if args.peak_size:
         cmd += ["--peak-size", str(args.peak_size)]
     if args.threads:
@@ -308,29 +361,40 @@ def write_markdown(result: dict, path: Path) -> None:
         f"- versions: " + ", ".join(f"{k} {v}" for k, v in m["versions"].items()),
         f"- command: `{result['command']}`",
         f"- load average at start {m['loadavg_start']}, at end {result.get('loadavg_end')}",
+        f"- CPU bf16 features: {m.get('cpu_bf16')}",
         f"- batch {result['args']['batch']} x K={result['args']['context']}; {result['args']['steps']} timed steps "
-        f"after {result['args']['warmup']} warm-up; reference row `{result['reference']}`",
+        f"after {result['args']['warmup']} warm-up; precisions {result.get('precisions')} (timed steps interleaved); "
+        f"reference row `{result['reference']}`",
+        f"- matmul peak: per precision, on the row's own GEMM shapes (`--peak-shapes {result['args']['peak_shapes']}`), "
+        "best of before/after the row; each row is a fraction of the peak of its own precision",
         "",
-        "| row | s/step | steps/s | samples/s | model FLOP/step | executed FLOP/step | model FLOP/s | matmul peak | % of peak | "
-        "% of peak (CPU-time adjusted) | time vs ref | peak mem (GiB) | trainable params |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| row | precision | s/step | steps/s | samples/s | model FLOP/step | executed FLOP/step | model FLOP/s | "
+        "matmul peak (own precision) | % of peak | % of peak (CPU-time adjusted) | speedup vs fp32 | time vs ref | "
+        "peak mem (GiB) | trainable params |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in result["rows"]:
         if "error" in r:
-            lines.append(f"| {r['row']} | failed: {r['error'][:80]} |" + " |" * 12)
+            lines.append(f"| {r['row']} | failed: {r['error'][:80]} |" + " |" * 13)
             continue
-        lines.append(
-            f"| {r['row']} | {r['step_s']:.4g} | {r['steps_per_s']:.3g} | {r['samples_per_s']:.3g} | "
-            f"{C.fmt_flops(r['model_flop_per_step']['total'])} | {C.fmt_flops(r['executed_flop_per_step'])} | "
-            f"{C.fmt_flops(r['achieved_model_flops'])} | {C.fmt_flops(r['matmul_peak_flops'])} | "
-            f"{100 * r['fraction_of_peak']:.1f}% | "
-            + (f"{100 * r['fraction_of_peak_cpu_time']:.1f}% (CPU share {100 * r['cpu_share']:.0f}%)"
-               if "fraction_of_peak_cpu_time" in r else "-")
-            + f" | {r.get('time_ratio_to_reference', float('nan')):.3g}x | "
-            f"{r['peak_memory_bytes'] / 2**30:.2f} | {r['params']['trainable']:,} |"
-        )
+        for p, d in r.get("by_precision", {r.get("precision", "fp32"): r}).items():
+            fp32 = r.get("by_precision", {}).get("fp32")
+            speedup = f"{fp32['step_s'] / d['step_s']:.2f}x" if fp32 is not None and p != "fp32" else "-"
+            mem = d.get("step_peak_memory_bytes") if len(r.get("precisions", [])) > 1 else r["peak_memory_bytes"]
+            lines.append(
+                f"| {r['row']} | {p} | {d['step_s']:.4g} | {d['steps_per_s']:.3g} | {d['samples_per_s']:.3g} | "
+                f"{C.fmt_flops(r['model_flop_per_step']['total'])} | {C.fmt_flops(r['executed_flop_per_step'])} | "
+                f"{C.fmt_flops(d['achieved_model_flops'])} | {C.fmt_flops(d['matmul_peak_flops'])} | "
+                f"{100 * d['fraction_of_peak']:.1f}% | "
+                + (f"{100 * d['fraction_of_peak_cpu_time']:.1f}% (CPU share {100 * d['cpu_share']:.0f}%)"
+                   if "fraction_of_peak_cpu_time" in d else "-")
+                + f" | {speedup} | {d.get('time_ratio_to_reference', float('nan')):.3g}x | "
+                f"{(mem or 0) / 2**30:.2f} | {r['params']['trainable']:,} |"
+            )
     lines += ["", "FLOP conventions: `benchmarks/_common.py` docstring; model FLOP excludes activation-checkpoint "
-              "recomputation, executed FLOP (torch.utils.flop_counter formulas in a dispatch mode) includes it.", ""]
+              "recomputation, executed FLOP (torch.utils.flop_counter formulas in a dispatch mode) includes it. "
+              "With several precisions, peak mem is each one's timed-step RSS high-water (the process's, so it "
+              "includes what the other precision left allocated).", ""]
     path.write_text("\n".join(lines))
 
 
@@ -347,7 +411,12 @@ def main(argv=None) -> dict | None:
     p.add_argument("--lm-len", type=int, default=1024)
     p.add_argument("--peak-size", type=int, default=None, help="matmul size for the peak (2048 CPU / 8192 CUDA)")
     p.add_argument("--peak-seconds", type=float, default=2.0)
-    p.add_argument("--fp32", action="store_true", help="no bf16 autocast on CUDA")
+    p.add_argument("--precision", choices=PRECISION_CHOICES, default=None,
+                   help="run only this precision (default: fp32 and bf16 interleaved on a CPU with native bf16, "
+                        "fp32 on other CPUs, bf16 on CUDA)")
+    p.add_argument("--fp32", action="store_true", help="same as --precision fp32 (kept for old commands)")
+    p.add_argument("--peak-shapes", choices=("model", "square"), default="model",
+                   help="matmul peak on the row's own GEMM shapes (default) or a square --peak-size product")
     p.add_argument("--threads", type=int, default=None,
                    help="torch CPU threads per row (default: torch's); 1 gives a contention-free per-core figure")
     p.add_argument("--no-flop-counter", action="store_true", help="skip the FlopCounterMode cross-check")
@@ -363,6 +432,10 @@ def main(argv=None) -> dict | None:
         return None
 
     device = torch.device(args.device)
+    try:
+        precs = _precisions(args, device)
+    except ValueError as err:
+        raise SystemExit(str(err)) from None
     rows = ALL_ROWS if args.rows == "all" else [r.strip() for r in args.rows.split(",") if r.strip()]
     for r in rows:
         _row_spec(r, args.tiny)
@@ -373,6 +446,7 @@ def main(argv=None) -> dict | None:
         "args": vars(args),
         "machine": C.machine_info(device),
         "reference": args.reference,
+        "precisions": precs,
         "rows": [],
     }
     for name in rows:
@@ -394,18 +468,32 @@ def main(argv=None) -> dict | None:
         res["wall_s"] = time.perf_counter() - t0
         result["rows"].append(res)
         if "error" not in res:
-            print(f"  {res['step_s']:.3f} s/step, {res['samples_per_s']:.1f} samples/s, "
-                  f"{C.fmt_flops(res['model_flop_per_step']['total'])}FLOP/step, "
-                  f"{100 * res['fraction_of_peak']:.1f}% of {C.fmt_flops(res['matmul_peak_flops'])}FLOP/s"
-                  + (f" ({100 * res['fraction_of_peak_cpu_time']:.1f}% CPU-time adjusted)"
-                     if "fraction_of_peak_cpu_time" in res else ""), flush=True)
+            for p, d in res["by_precision"].items():
+                print(f"  {p}: {d['step_s']:.3f} s/step, {d['samples_per_s']:.1f} samples/s, "
+                      f"{C.fmt_flops(res['model_flop_per_step']['total'])}FLOP/step, "
+                      f"{100 * d['fraction_of_peak']:.1f}% of the {p} peak {C.fmt_flops(d['matmul_peak_flops'])}FLOP/s"
+                      + (f" ({100 * d['fraction_of_peak_cpu_time']:.1f}% CPU-time adjusted)"
+                         if "fraction_of_peak_cpu_time" in d else ""), flush=True)
+            if "bf16_vs_fp32" in res:
+                v = res["bf16_vs_fp32"]
+                print(f"  bf16 vs fp32: step {v['step_speedup']:.2f}x faster, matmul peak {v['matmul_peak_ratio']:.2f}x",
+                      flush=True)
         C.write_json(out_path, result)  # partial results survive an interruption
     ref = next((r for r in result["rows"] if r["row"] == args.reference and "error" not in r), None)
     for r in result["rows"]:
-        if ref is not None and "error" not in r:
-            r["time_ratio_to_reference"] = r["step_s"] / ref["step_s"]
-            r["samples_per_s_ratio_to_reference"] = r["samples_per_s"] / ref["samples_per_s"]
-            r["fraction_of_peak_ratio_to_reference"] = r["fraction_of_peak"] / ref["fraction_of_peak"]
+        if ref is None or "error" in r:
+            continue
+        for p, d in r["by_precision"].items():  # against the reference row at the same precision
+            rd = ref["by_precision"].get(p)
+            if rd is None:
+                continue
+            d["time_ratio_to_reference"] = d["step_s"] / rd["step_s"]
+            d["samples_per_s_ratio_to_reference"] = d["samples_per_s"] / rd["samples_per_s"]
+            d["fraction_of_peak_ratio_to_reference"] = d["fraction_of_peak"] / rd["fraction_of_peak"]
+        first = r["by_precision"][r["precisions"][0]]
+        for k in ("time_ratio_to_reference", "samples_per_s_ratio_to_reference", "fraction_of_peak_ratio_to_reference"):
+            if k in first:
+                r[k] = first[k]
     result["loadavg_end"] = list(os.getloadavg())
     C.write_json(out_path, result)
     write_markdown(result, out_path.with_suffix(".md"))

@@ -1,4 +1,7 @@
 import os
+import shutil
+import tempfile
+from pathlib import Path
 
 import pytest
 import torch
@@ -6,6 +9,53 @@ import torch
 # Tests must never wait on the Hugging Face hub (unreachable on CI machines).
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
+
+# Every data/cache root the package (and Minari) uses points into one session folder, set
+# before any test module is imported, so the suite never reads or writes the user's
+# ~/.minari/datasets or ~/.cache/torchrl_lamo. Tests that want their own roots monkeypatch
+# these variables (restored to the session folder afterwards); module fixtures that generate
+# data once for several tests keep working (the session folder lives for the whole run).
+ROOT_VARS = ("MINARI_DATASETS_PATH", "TORCHRL_LAMO_CACHE")
+USER_ROOTS = sorted({Path(os.environ[v]).expanduser() for v in ROOT_VARS if os.environ.get(v)}
+                    | {Path.home() / ".minari" / "datasets", Path.home() / ".cache" / "torchrl_lamo"})
+SESSION_ROOT = Path(tempfile.mkdtemp(prefix="torchrl_lamo-tests-"))
+os.environ["MINARI_DATASETS_PATH"] = str(SESSION_ROOT / "minari")
+os.environ["TORCHRL_LAMO_CACHE"] = str(SESSION_ROOT / "cache")
+
+
+def _snapshot(roots) -> dict:
+    """``{path: (size, mtime_ns)}`` of everything under ``roots`` (missing roots: empty)."""
+    out = {}
+    for root in roots:
+        if not root.exists():
+            out[str(root)] = None
+            continue
+        for p in [root, *root.rglob("*")]:
+            try:
+                st = p.lstat()
+            except OSError:
+                continue
+            out[str(p)] = (st.st_size if p.is_file() else 0, st.st_mtime_ns)
+    return out
+
+
+_USER_BEFORE = _snapshot(USER_ROOTS)
+
+
+@pytest.fixture(scope="session")
+def session_root() -> Path:
+    """The session folder every data/cache root points into."""
+    return SESSION_ROOT
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _user_roots_untouched():
+    """Fails the session (an error at teardown) if the suite changed the user's data folders."""
+    yield
+    after = _snapshot(USER_ROOTS)
+    changed = sorted(k for k in set(_USER_BEFORE) | set(after) if _USER_BEFORE.get(k) != after.get(k))
+    shutil.rmtree(SESSION_ROOT, ignore_errors=True)
+    assert not changed, f"the test suite modified the user's data/cache folders: {changed[:10]}"
 
 
 @pytest.fixture(autouse=True)

@@ -96,7 +96,10 @@ def test_token_layout_and_timestep_embedding():
 def _step(model, loss_fn, td, lm_ids=None, steps=1):
     opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-2, weight_decay=0.0)
     for _ in range(steps):
-        out = loss_fn(td, language_input_ids=lm_ids) if lm_ids is not None else loss_fn(td)
+        if lm_ids is not None:
+            td = td.clone()
+            td.set_non_tensor("language_input_ids", lm_ids)
+        out = loss_fn(td)
         total = out["loss_action"] + out["loss_language"]
         opt.zero_grad()
         total.backward()

@@ -8,7 +8,7 @@ import torch
 from transformers import AutoModelForCausalLM, GPT2Config
 
 from torchrl_lamo import SMOLLM2_NAME, LanguageBackbone, load_backbone, load_tokenizer
-from torchrl_lamo import backbones as bb
+from torchrl_lamo.modules import backbones as bb
 
 
 @pytest.mark.parametrize("name", ["gpt2-tiny", "llama-tiny"])

@@ -68,3 +68,25 @@ def test_bad_inputs(tokenizer, tmp_path):
     with pytest.raises(ValueError, match="not UTF-8"):
         LanguageCorpus(tokenizer, source="files", files=[bad], cache_dir=tmp_path / "c2")
     assert bad.exists() and short.exists()
+
+
+def test_info_describes_the_corpus_used(tokenizer, tmp_path):
+    import hashlib
+    import json
+
+    fa = tmp_path / "a.txt"
+    fa.write_text(TEXT_A)
+    c = LanguageCorpus(tokenizer, source="auto", files=[fa], block_len=64, cache_dir=tmp_path / "cache", max_blocks=3)
+    info = c.info()
+    json.dumps(info)  # JSON-able
+    assert info["source"] == "files"  # the resolved source, not "auto"
+    assert info["num_blocks"] == 3 and info["block_len"] == 64 and info["total_tokens"] == 3 * 64
+    assert info["stream_tokens"] == c.num_tokens > info["total_tokens"]
+    assert info["cache_path"] == str(c.cache_path) and c.cache_path.exists()
+    want = hashlib.sha256(c.blocks.to(torch.int64).numpy().tobytes()).hexdigest()[:16]
+    assert info["sha256"] == want and len(want) == 16
+    again = LanguageCorpus(tokenizer, source="files", files=[fa], block_len=64, cache_dir=tmp_path / "cache",
+                           max_blocks=3).info()
+    assert again == info  # read from the cache: same content, same hash
+    other = LanguageCorpus(tokenizer, source="files", files=[fa], block_len=64, cache_dir=tmp_path / "cache").info()
+    assert other["sha256"] != info["sha256"] and other["num_blocks"] > 3

@@ -159,7 +159,7 @@ def random_policy(tmp_path):
 
 def test_generate_writes_minari_dataset(roots, random_policy):
     path = generate_dataset("hopper-medium", transitions=150, seed=7, policy_file=random_policy, num_envs=4,
-                            progress=False)
+                            progress=False, dataset_id=DATASET_ID)  # an explicit id is honoured
     assert path == roots / DATASET_ID
     ds = minari.load_dataset(DATASET_ID)
     assert ds.total_steps >= 150
@@ -175,13 +175,15 @@ def test_generate_writes_minari_dataset(roots, random_policy):
     # same seed, same data
     path2 = generate_dataset("hopper-medium", transitions=150, seed=7, policy_file=random_policy, num_envs=4,
                              progress=False, out=roots.parent / "other")
+    assert path2 == roots.parent / "other" / "torchrl_lamo/hopper/medium-150-seed7-v0"  # default: a sized id
     a = load_minari_tensordict(path, cache=False)
     b = load_minari_tensordict(path2, cache=False)
     assert (a["observation"] == b["observation"]).all() and (a["action"] == b["action"]).all()
     # never overwrites an existing dataset
     stamp = (path / "data" / "main_data.hdf5").stat().st_mtime_ns
     with pytest.raises(FileExistsError, match="left untouched"):
-        generate_dataset("hopper-medium", transitions=50, policy_file=random_policy, progress=False)
+        generate_dataset("hopper-medium", transitions=50, policy_file=random_policy, progress=False,
+                         dataset_id=DATASET_ID)
     assert (path / "data" / "main_data.hdf5").stat().st_mtime_ns == stamp
 
 
@@ -189,8 +191,9 @@ def test_generate_writes_minari_dataset(roots, random_policy):
 def test_generate_from_committed_policy_loads_through_buffer(roots, name):
     """Each medium dataset can be made from its committed policy and read by the buffer;
     even one or two episodes score far above a random policy (D4RL-normalised ~0)."""
-    generate_dataset(name, transitions=1000, seed=3, num_envs=1, progress=False)
-    rb = LaMoReplayBuffer(name, allow_download=False, batch_size=4)
+    path = generate_dataset(name, transitions=1000, seed=3, num_envs=1, progress=False)
+    assert path.name == "medium-1k-seed3-v0"  # a small dataset never takes the canonical name
+    rb = LaMoReplayBuffer(path, allow_download=False, batch_size=4)
     assert rb.num_transitions >= 1000 and rb.normalized_score > 15
     batch = rb.sample()
     assert batch["observation"].shape[:2] == (4, rb.context_len) and batch["mask"].any()
@@ -214,7 +217,7 @@ def test_committed_policies_load_and_act_like_trained_policies():
     """All three medium policies are committed, with cards, and they walk/run: over the
     first 100 steps each earns > 100 reward (a random policy earns < 60 and falls)."""
     from torchrl_lamo.datasets.behavior import evaluate_policy, load_policy, policy_path
-    from torchrl_lamo.tasks import TASKS
+    from torchrl_lamo.envs import TASKS
 
     for name, task in TASKS.items():
         st, card_path = policy_path(name)

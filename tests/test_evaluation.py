@@ -7,7 +7,7 @@ import torch
 
 from torchrl_lamo import LaMoActor
 from torchrl_lamo.evaluation import Evaluator, episode_seeds, parse_targets
-from torchrl_lamo.tasks import get_task
+from torchrl_lamo.envs import get_task
 
 
 @pytest.fixture(scope="module")
@@ -87,7 +87,56 @@ def test_deterministic_and_round_seeds(actor):
     ev.close()
     assert a[0]["episodes"] == b[0]["episodes"]
     assert {e["seed"] for e in a[0]["episodes"]}.isdisjoint({e["seed"] for e in c[0]["episodes"]})
-    assert a[0]["episodes"][0]["length"] <= 20
+    # The cap binds (a random hopper falls within 20 steps only sometimes): every length is in
+    # [1, 20] and the rollout never ran past the cap.
+    lengths = [e["length"] for r in (a, c) for e in r[0]["episodes"]]
+    assert all(1 <= n <= 20 for n in lengths)
+    short = Evaluator("hopper", targets=[1800], episodes=2, context_len=3, max_episode_steps=3, seed=1)
+    capped = short.evaluate(actor, round_index=0)
+    short.close()
+    assert [e["length"] for e in capped[0]["episodes"]] == [3, 3]  # truncated exactly at the cap
+
+
+def test_any_tensordict_policy_runs_without_adapter():
+    """The evaluator runs TorchRL's DT actor and a BC TensorDictModule directly; the BC run
+    equals a plain gymnasium loop applying the same network."""
+    from tensordict.nn import TensorDictModule
+    from torchrl.data import Bounded
+    from torchrl.modules import DTActor, ProbabilisticActor, TanhDelta
+
+    torch.manual_seed(0)
+    net = torch.nn.Sequential(torch.nn.Linear(11, 3), torch.nn.Tanh())
+    bc = TensorDictModule(net, in_keys=["observation"], out_keys=["action_pred"])
+    ev = Evaluator("hopper", targets=[1800], episodes=2, context_len=1, max_episode_steps=15, seed=3)
+    res = ev.evaluate(bc)
+    ev.close()
+    for row in res[0]["episodes"]:
+        env = gym.make("Hopper-v5")
+        obs, _ = env.reset(seed=row["seed"])
+        total = 0.0
+        for t in range(15):
+            with torch.no_grad():
+                act = net(torch.as_tensor(obs, dtype=torch.float32)).numpy()
+            obs, r, term, trunc, _ = env.step(act)
+            total += float(r)
+            if term or trunc:
+                break
+        env.close()
+        assert row["return"] == pytest.approx(total, rel=1e-5, abs=1e-4) and row["length"] == t + 1
+
+    dt_net = DTActor(state_dim=11, action_dim=3, transformer_config=dict(
+        n_embd=16, n_layer=1, n_head=1, n_inner=32, activation="relu", n_positions=64, resid_pdrop=0.0,
+        attn_pdrop=0.0))
+    spec = Bounded(low=-torch.ones(3), high=torch.ones(3), shape=(3,))
+    dt = ProbabilisticActor(TensorDictModule(dt_net, in_keys=["observation", "action", "return_to_go"],
+                                             out_keys=["param"]), in_keys=["param"], out_keys=["action_pred"],
+                            spec=spec, distribution_class=TanhDelta,
+                            distribution_kwargs={"low": spec.space.low, "high": spec.space.high})
+    ev = Evaluator("hopper", targets=[3600, 1800], episodes=1, context_len=4, max_episode_steps=10, seed=3)
+    a, b = ev.evaluate(dt), ev.evaluate(dt)
+    ev.close()
+    assert a == [dict(r, wall_time_s=a[i]["wall_time_s"], env_steps_per_s=a[i]["env_steps_per_s"])
+                 for i, r in enumerate(b)]  # deterministic mode: the same episodes twice
 
 
 def test_parse_targets():

@@ -17,7 +17,10 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(Path(__file__).parent))
 from _tiny_minari import rollout_episodes, write_dataset  # noqa: E402
 
-from torchrl_lamo.training import RunDir, RunExistsError, make_optimizer, train, warmup_constant  # noqa: E402
+from torchrl_lamo.trainer.config import TrainingInterrupted, UsageError  # noqa: E402
+from torchrl_lamo.trainer.loop import OfflineTrainer  # noqa: E402
+from torchrl_lamo.trainer.optim import make_optimizer, warmup_constant  # noqa: E402
+from torchrl_lamo.trainer.run_dir import RunDir, RunExistsError  # noqa: E402
 
 SMOKE = ["--preset", "smoke", "--threads", "1", "--no-progress"]
 
@@ -121,17 +124,17 @@ def test_paper_dt_flag_set(data_root, lamo, tmp_path):
 
 
 def test_bad_inputs(data_root, lamo, tmp_path):
-    with pytest.raises(ValueError, match="known tasks"):
+    with pytest.raises(UsageError, match="known tasks"):
         lamo.main(SMOKE + ["--env", "pendulum", "--out", str(tmp_path / "a")])
-    with pytest.raises(SystemExit):
+    with pytest.raises(UsageError, match="--preset nonsense"):
         lamo.main(["--preset", "nonsense", "--out", str(tmp_path / "b")])
     with pytest.raises((ValueError, OSError), match="[Bb]ackbone"):
         lamo.main(SMOKE + ["--backbone", "no-such-model-xyz", "--out", str(tmp_path / "c")])
-    with pytest.raises(ValueError, match="targets"):
+    with pytest.raises(UsageError, match="targets"):
         lamo.main(SMOKE + ["--targets", "36OO;1800", "--out", str(tmp_path / "d")])
-    with pytest.raises(SystemExit, match="tokenizer"):
+    with pytest.raises(UsageError, match="tokenizer"):
         lamo.main(SMOKE + ["--lm-weight", "0.1", "--out", str(tmp_path / "e")])
-    with pytest.raises(SystemExit, match="finetune"):
+    with pytest.raises(SystemExit):  # argparse: --finetune has choices
         lamo.main(SMOKE + ["--finetune", "partial", "--out", str(tmp_path / "f")])
     # an existing finished run is refused, --overwrite replaces it
     out = tmp_path / "done"
@@ -140,62 +143,105 @@ def test_bad_inputs(data_root, lamo, tmp_path):
         lamo.main(SMOKE + ["--out", str(out), "--steps", "3"])
     assert lamo.main(SMOKE + ["--out", str(out), "--steps", "3", "--overwrite"])["finished"]
     # resume takes the run's own config
-    with pytest.raises(SystemExit, match="own saved config"):
+    with pytest.raises(UsageError, match="own saved config"):
         lamo.main(["--resume", str(out), "--lr", "1e-3"])
     with pytest.raises(RunExistsError, match="finished"):
         lamo.main(["--resume", str(out)])
 
 
-def test_ctrl_c_saves_checkpoint(tmp_path):
-    """A KeyboardInterrupt mid-run leaves a loadable checkpoint of the last finished step."""
-    model = torch.nn.Linear(3, 1)
+def test_saved_config_reproduces_the_run(data_root, lamo, tmp_path):
+    """config.yaml holds the run's config; --config FILE replays it (same losses, evals, score)."""
+    first = lamo.main(SMOKE + ["--out", str(tmp_path / "a"), "--seed", "2", "--lr", "3e-3"])
+    text = (tmp_path / "a" / "config.yaml").read_text()
+    assert "lr: 0.003" in text and "seed: 2" in text
+    again = lamo.main(["--config", str(tmp_path / "a" / "config.yaml"), "--out", str(tmp_path / "b"),
+                       "--threads", "1", "--no-progress"])
+    assert again["train_log"] == first["train_log"] and again["score"] == first["score"]
+    assert {k: v for k, v in again["config"].items() if k not in ("out", "config", "versions", "hardware")} == \
+        {k: v for k, v in first["config"].items() if k not in ("out", "config", "versions", "hardware")}
+
+
+def test_csv_and_tensorboard_loggers(data_root, lamo, tmp_path):
+    lamo.main(SMOKE + ["--out", str(tmp_path / "csv"), "--logger", "csv"])
+    scalars = {p.name for p in (tmp_path / "csv" / "logs").rglob("*.csv")}
+    assert {"train/loss_action.csv", "train/lr.csv", "train/grad_norm.csv"} <= \
+        {f"{p.parent.name}/{p.name}" for p in (tmp_path / "csv" / "logs").rglob("*.csv")}, scalars
+    assert any(p.name.startswith("target_") for p in (tmp_path / "csv" / "logs").rglob("*.csv"))
+    rows = next((tmp_path / "csv" / "logs").rglob("loss_action.csv")).read_text().splitlines()
+    assert [int(r.split(",")[0]) for r in rows] == [1, 2, 3, 4, 5, 6]
+    pytest.importorskip("tensorboard")
+    lamo.main(SMOKE + ["--out", str(tmp_path / "tb"), "--logger", "tensorboard"])
+    assert any(p.name.startswith("events.out.tfevents") for p in (tmp_path / "tb" / "logs").rglob("*"))
+
+
+def _toy_trainer(tmp_path, model, x, evaluate, resume=False, steps=10):
     opt = make_optimizer(model.parameters(), 1e-2, 0.0)
-    sched = warmup_constant(opt, 1)
+    return OfflineTrainer(run=RunDir(tmp_path / "r", resume=resume), model=model, optimizer=opt,
+                          scheduler=warmup_constant(opt, 1), evaluate=evaluate, header=lambda: {"config": {}},
+                          steps=steps, eval_every=5, batch_size=8, progress=False, resume=resume)
+
+
+def test_sigint_inside_a_step_saves_that_step(tmp_path):
+    """A real SIGINT in the middle of step 3 lets the step finish, checkpoints step 4 and raises
+    TrainingInterrupted (exit code 130); the weights on disk are the model's."""
+    import signal
+
+    model = torch.nn.Linear(3, 1)
     x = torch.randn(8, 3)
-
-    def loss_fn(step):
-        if step == 3:
-            raise KeyboardInterrupt
-        return {"loss_action": model(x).pow(2).mean()}
-
-    run = RunDir(tmp_path / "r")
-    kw = dict(run=run, model=model, optimizer=opt, scheduler=sched, loss_fn=loss_fn,
-              evaluate_fn=lambda s, r: [{"target_return": 1.0, "normalized_score": 0.0, "mean_return": 0.0,
-                                         "std_return": 0.0, "episodes": []}],
-              trainable_state=model.state_dict, load_trainable_state=model.load_state_dict,
-              extra_state=dict, load_extra_state=lambda s: None, results_header=lambda: {"config": {}},
-              steps=10, eval_every=5, batch_size=8, progress=False)
-    res = train(**kw)
-    assert res["finished"] is False and res["train"]["steps"] == 3
+    ev = lambda r: [{"target_return": 1.0, "normalized_score": 0.0, "mean_return": 0.0, "std_return": 0.0,
+                     "episodes": []}]  # noqa: E731
+    trainer = _toy_trainer(tmp_path, model, x, ev)
+    with pytest.raises(TrainingInterrupted) as info:
+        for step in trainer.steps():
+            loss = model(x).pow(2).mean()
+            if step == 3:
+                signal.raise_signal(signal.SIGINT)
+            trainer.update({"loss_action": loss})
+    assert info.value.exit_code == 130 and "--resume" in str(info.value)
+    trainer.run.close()
     weights, state = RunDir(tmp_path / "r", resume=True).load_checkpoint()
-    assert state["step"] == 3
+    assert state["step"] == 4
     torch.testing.assert_close(weights["weight"], model.weight.detach())
     with pytest.raises(RunExistsError, match="--resume"):
         RunDir(tmp_path / "r")
 
 
 def test_interrupted_evaluation_is_redone_on_resume(tmp_path):
+    import signal
+
     model = torch.nn.Linear(3, 1)
     x = torch.randn(8, 3)
     calls = []
 
-    def evaluate_fn(step, round_index):
-        calls.append(step)
+    def evaluate(round_index):
+        calls.append(round_index)
         if len(calls) == 1:
-            raise KeyboardInterrupt  # Ctrl-C during the step-5 evaluation
-        return [{"target_return": 1.0, "normalized_score": float(step), "mean_return": 0.0, "std_return": 0.0,
-                 "episodes": []}]
+            signal.raise_signal(signal.SIGTERM)  # during the step-5 evaluation: stops at once
+        return [{"target_return": 1.0, "normalized_score": float(round_index * 5), "mean_return": 0.0,
+                 "std_return": 0.0, "episodes": []}]
 
     def run_once(resume):
-        opt = make_optimizer(model.parameters(), 1e-2, 0.0)
-        return train(run=RunDir(tmp_path / "r", resume=resume), model=model, optimizer=opt,
-                     scheduler=warmup_constant(opt, 1), loss_fn=lambda s: {"loss_action": model(x).pow(2).mean()},
-                     evaluate_fn=evaluate_fn, trainable_state=model.state_dict,
-                     load_trainable_state=model.load_state_dict, extra_state=dict, load_extra_state=lambda s: None,
-                     results_header=lambda: {"config": {}}, steps=10, eval_every=5, batch_size=8, progress=False)
+        trainer = _toy_trainer(tmp_path, model, x, evaluate, resume=resume)
+        try:
+            for _ in trainer.steps():
+                trainer.update({"loss_action": model(x).pow(2).mean()})
+            return trainer.finish()
+        finally:
+            trainer.run.close()
 
-    first = run_once(False)
+    with pytest.raises(TrainingInterrupted) as info:
+        run_once(False)
+    assert info.value.exit_code == 143
+    first = json.loads((tmp_path / "r" / "results.json").read_text())
     assert first["finished"] is False and first["train"]["steps"] == 5 and first["evals"] == []
     second = run_once(True)
-    assert second["finished"] and [e["step"] for e in second["evals"]] == [5, 10] and calls == [5, 5, 10]
+    assert second["finished"] and [e["step"] for e in second["evals"]] == [5, 10] and calls == [1, 1, 2]
     assert second["score"] == 10.0
+
+
+def test_update_is_required_in_each_step(tmp_path):
+    model = torch.nn.Linear(3, 1)
+    trainer = _toy_trainer(tmp_path, model, None, lambda r: [])
+    with pytest.raises(RuntimeError, match="update"):
+        for _ in trainer.steps():
+            pass

@@ -30,7 +30,9 @@ def model():
 def test_is_a_torchrl_loss_module_with_loss_entries(model):
     loss = LaMoLoss(model, lm_weight=0.1)
     assert isinstance(loss, LossModule)
-    out = loss(batch(), language_input_ids=torch.randint(0, 1024, (2, 12)))
+    td = batch()
+    td.set_non_tensor("language_input_ids", torch.randint(0, 1024, (2, 12)))
+    out = loss(td)
     assert set(out.keys()) == {"loss_action", "loss_language", "language_ce"}
     assert not out["language_ce"].requires_grad
     torch.testing.assert_close(out["loss_language"].detach(), 0.1 * out["language_ce"])
@@ -84,10 +86,72 @@ def test_bad_loss_inputs(model):
 
 
 def test_set_keys(model):
+    """The action target can live under another key than the actor's action input:
+    the loss must read its target there (non-zero data, so the assertion can fail)."""
     loss = LaMoLoss(model)
     loss.set_keys(action_target="expert_action")
     td = batch()
-    td["expert_action"] = td.pop("action") * 0
-    td["action"] = torch.zeros_like(td["expert_action"])
-    assert torch.isfinite(loss(td)["loss_action"])
+    td["expert_action"] = torch.randn_like(td["action"]) * 3
+    out = loss(td)["loss_action"]
+    pred = model(td.clone())["action_pred"]
+    m = td["mask"]
+    torch.testing.assert_close(out, ((pred - td["expert_action"])[m] ** 2).mean())
+    assert not torch.allclose(out, LaMoLoss(model)(td)["loss_action"])
     assert "expert_action" in loss.in_keys
+
+
+def test_default_keys_is_an_instance():
+    assert isinstance(LaMoLoss.default_keys, LaMoLoss._AcceptedKeys)
+
+
+def test_tensordict_keys_renamed_everywhere(model):
+    """torchrl's ``tensordict_keys_test``: rename every key of the actor and of the loss,
+    move the data there; the losses equal those under the default keys."""
+    ids = torch.randint(0, 1024, (2, 12))
+    td = batch()
+    td.set_non_tensor("language_input_ids", ids)
+    ref = LaMoLoss(model, lm_weight=0.5)(td)
+    actor_keys = {"return_to_go": ("ctx", "rtg"), "observation": ("ctx", "obs"), "action": ("ctx", "act"),
+                  "timestep": "t", "mask": "valid", "action_pred": "pred"}
+    loss_keys = {"action_target": "target_act", "action_pred": "pred", "mask": "valid",
+                 "language_input_ids": ("lang", "ids")}
+    renamed = TensorDict(batch_size=td.batch_size)
+    for old, new in [("return_to_go", ("ctx", "rtg")), ("observation", ("ctx", "obs")),
+                     ("action", ("ctx", "act")), ("timestep", "t"), ("mask", "valid")]:
+        renamed.set(new, td.get(old))
+    renamed.set("target_act", td.get("action"))
+    renamed.set_non_tensor(("lang", "ids"), ids)
+    model.set_keys(**actor_keys)
+    try:
+        loss = LaMoLoss(model, lm_weight=0.5)
+        loss.set_keys(**loss_keys)
+        out = loss(renamed)
+        for k in ("loss_action", "loss_language", "language_ce"):
+            torch.testing.assert_close(out[k], ref[k])
+        assert set(map(str, loss.in_keys)) >= {str(("ctx", "rtg")), "target_act", "valid", str(("lang", "ids"))}
+    finally:
+        model.set_keys(**LaMoActor.default_keys)
+
+
+def test_call_with_keyword_tensors(model):
+    """``@dispatch``: the loss runs on plain tensors and returns its out_keys in order."""
+    td = batch()
+    ids = torch.randint(0, 1024, (2, 12))
+    td.set_non_tensor("language_input_ids", ids)
+    loss = LaMoLoss(model, lm_weight=0.1)
+    ref = loss(td)
+    loss_action, loss_language, ce = loss(
+        return_to_go=td["return_to_go"], observation=td["observation"], action=td["action"],
+        timestep=td["timestep"], mask=td["mask"], language_input_ids=ids)
+    torch.testing.assert_close(loss_action, ref["loss_action"])
+    torch.testing.assert_close(loss_language, ref["loss_language"])
+    torch.testing.assert_close(ce, ref["language_ce"])
+
+
+def test_state_dict_round_trip(model):
+    loss = LaMoLoss(model)
+    sd = loss.state_dict()
+    other = LaMoLoss(LaMoActor.from_pretrained("gpt2-tiny", pretrained=False, obs_dim=4, act_dim=2, seed=5).eval())
+    other.load_state_dict(sd)
+    td = batch()
+    torch.testing.assert_close(other(td)["loss_action"], loss(td)["loss_action"])

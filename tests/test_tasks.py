@@ -3,7 +3,7 @@ import dataclasses
 import gymnasium as gym
 import pytest
 
-from torchrl_lamo.tasks import TASKS, get_task, known_datasets
+from torchrl_lamo.envs import TASKS, get_task, known_datasets
 
 
 def test_registry_values():

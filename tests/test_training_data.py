@@ -1,14 +1,28 @@
-"""The trainers' data step: a generated small dataset never takes the canonical name."""
+"""The trainers' data step: a generated small dataset never takes the canonical name, and a
+name that does not resolve is never replaced by generated data."""
 
-from torchrl_lamo.training import load_offline_data
+import pytest
+
+from torchrl_lamo.datasets import DatasetNotFoundError
+from torchrl_lamo.envs import get_task
+from torchrl_lamo.trainer.data import load_offline_data
 
 
 def test_small_generated_dataset_gets_its_own_id(tmp_path, monkeypatch):
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path))
     kw = dict(ratio=1.0, seed=0, context_len=4, batch_size=2, generate_transitions=300, progress=False)
-    rb, task, generated, _ = load_offline_data("hopper-medium", "hopper", **kw)
-    assert generated and task.name == "hopper" and rb.num_transitions >= 300
+    rb, info = load_offline_data("hopper-medium", get_task("hopper"), **kw)
+    assert info["generated_this_run"] and rb.num_transitions >= 300
     assert rb.dataset_id == "torchrl_lamo/hopper/medium-300-seed0-v0"
     assert not (tmp_path / "torchrl_lamo" / "hopper" / "medium-v0").exists()  # canonical name left free
-    again, _, generated_again, _ = load_offline_data("hopper-medium", "hopper", **kw)
-    assert not generated_again and again.num_transitions == rb.num_transitions  # reused, not regenerated
+    again, info2 = load_offline_data("hopper-medium", get_task("hopper"), **kw)
+    assert not info2["generated_this_run"] and again.num_transitions == rb.num_transitions  # reused
+
+
+@pytest.mark.parametrize("name", ["hoper-medium", "hopper-medum", "no/such/dataset-v0", "./missing-dir"])
+def test_unresolved_dataset_is_an_error_not_a_substitution(tmp_path, monkeypatch, name):
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path))
+    with pytest.raises((DatasetNotFoundError, ValueError)):
+        load_offline_data(name, get_task("hopper"), ratio=1.0, seed=0, context_len=4, batch_size=2,
+                          generate_transitions=300, progress=False)
+    assert not any(tmp_path.rglob("metadata.json"))  # nothing was generated

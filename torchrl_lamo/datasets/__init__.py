@@ -3,39 +3,69 @@ sampling and the language corpus of the auxiliary loss.
 
 Public names:
 
-* :class:`LaMoReplayBuffer` (alias :data:`TrajectoryDataset`): the ratio-subsampled
-  dataset with ``.sample() -> TensorDict[B, K]`` (``observation``, ``action``,
-  ``return_to_go``, ``timestep``, ``mask``);
+* :class:`LaMoReplayBuffer`: the ratio-subsampled dataset with
+  ``.sample() -> TensorDict[B, K]`` (``observation``, ``action``, ``return_to_go``,
+  ``timestep``, ``mask``);
 * :class:`SegmentSampler`: the vectorised K-step segment sampler (a TorchRL ``Sampler``);
 * :func:`load_minari_tensordict`: verified Minari -> memory-mapped TensorDict loader;
-* :func:`resolve_dataset`, :class:`DatasetNotFoundError`, :class:`DatasetCorruptError`;
-* :func:`generate_dataset`, :func:`train_policy`, :func:`load_policy`, :func:`evaluate_policy`;
+* :func:`resolve_dataset`, :func:`ensure_dataset`, :func:`generated_dataset_id`;
+* errors: :class:`DatasetNotFoundError`, :class:`UnknownDatasetError`,
+  :class:`DatasetCorruptError`, :class:`InvalidDataError`;
+* :func:`generate_dataset`, :func:`train_policy`, :func:`load_policy`, :func:`evaluate_policy`
+  (the SAC behaviour module is imported on first use of these names, not by
+  ``import torchrl_lamo.datasets``);
 * :class:`LanguageCorpus`, :func:`smollm2_tokenizer`.
 
 Command line: ``python -m torchrl_lamo.datasets {generate,train-policy,info} ...``.
 """
-from .behavior import BatchedPolicy, evaluate_policy, load_policy, policy_path, train_policy
 from .buffer import LaMoReplayBuffer, SegmentSampler, subsample_episodes
 from .corpus import LanguageCorpus, smollm2_tokenizer
+from .errors import DatasetCorruptError, DatasetNotFoundError, InvalidDataError, UnknownDatasetError
 from .generate import generate_dataset
-from .loader import DatasetCorruptError, load_minari_tensordict
-from .resolve import DatasetNotFoundError, ResolvedDataset, minari_root, resolve_dataset
+from .loader import load_minari_tensordict
+from .resolve import ResolvedDataset, ensure_dataset, generated_dataset_id, minari_root, resolve_dataset
 
-TrajectoryDataset = LaMoReplayBuffer
+_LAZY = {  # the SAC behaviour module (torchrl objectives/collectors) loads on first use
+    "BatchedPolicy": "behavior",
+    "evaluate_policy": "behavior",
+    "load_policy": "behavior",
+    "load_policy_card": "behavior",
+    "policy_path": "behavior",
+    "train_policy": "behavior",
+}
+
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        import importlib
+
+        value = getattr(importlib.import_module(f".{_LAZY[name]}", __name__), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_LAZY))
+
 
 __all__ = [
     "BatchedPolicy",
     "DatasetCorruptError",
     "DatasetNotFoundError",
+    "InvalidDataError",
     "LaMoReplayBuffer",
     "LanguageCorpus",
     "ResolvedDataset",
     "SegmentSampler",
-    "TrajectoryDataset",
+    "UnknownDatasetError",
+    "ensure_dataset",
     "evaluate_policy",
     "generate_dataset",
+    "generated_dataset_id",
     "load_minari_tensordict",
     "load_policy",
+    "load_policy_card",
     "minari_root",
     "policy_path",
     "resolve_dataset",

@@ -18,7 +18,10 @@ def main(argv=None) -> int:
 
     g = sub.add_parser("generate", help="generate a medium dataset from the committed behaviour policy")
     g.add_argument("name", help="hopper-medium, halfcheetah-medium or walker2d-medium")
-    g.add_argument("--transitions", type=int, default=1_000_000, help="minimum transitions (whole episodes)")
+    g.add_argument("--transitions", type=int, default=1_000_000,
+                   help="minimum transitions (whole episodes); any size other than 1,000,000 (or a --seed other "
+                        "than 0) is written under its own id, torchrl_lamo/<task>/medium-<N>-seed<S>-v0, never "
+                        "under the canonical torchrl_lamo/<task>/medium-v0")
     g.add_argument("--seed", type=int, default=0)
     g.add_argument("--out", default=None, help="Minari datasets root (default $MINARI_DATASETS_PATH or ~/.minari/datasets)")
     g.add_argument("--policy", default=None, help="a policy .safetensors instead of the committed one")
@@ -42,7 +45,7 @@ def main(argv=None) -> int:
     i.add_argument("--seed", type=int, default=0)
 
     args = parser.parse_args(argv)
-    from ..tasks import get_task
+    from ..envs.tasks import get_task
 
     try:
         if args.cmd == "generate":

@@ -14,20 +14,24 @@ This module does the same on the gymnasium ``-v5`` environments:
 
 Training stops as soon as an evaluation (20 episodes of the *stochastic* policy,
 the one that generates the data) has a mean return inside the task's medium band
-(:attr:`torchrl_lamo.tasks.Task.medium_band`). It is resumable: a checkpoint
+(:attr:`torchrl_lamo.envs.Task.medium_band`). It is resumable: a checkpoint
 (networks, optimisers, temperature, replay buffer, RNG states, log) is written
 atomically every ``--save-every`` frames and when the process gets SIGTERM/SIGINT,
 so ``timeout 550 python -m torchrl_lamo.datasets train-policy hopper`` can be
 repeated until it reports success. The result is the actor only, as safetensors,
 plus a JSON card, under ``torchrl_lamo/datasets/policies/<task>-medium.*``.
+
+Reset seeds of every evaluation come from the seed plan,
+:func:`torchrl_lamo._utils.seeds.behaviour_seed` (policy_eval, fresh, final, screening,
+confirmation): disjoint streams. Every file is written atomically with
+:mod:`torchrl_lamo._utils.io`; an unreadable policy, card, checkpoint or replay buffer
+raises :class:`~torchrl_lamo.datasets.errors.DatasetCorruptError` naming the file.
 """
 from __future__ import annotations
 
 import csv
-import json
 import os
 import platform
-import shutil
 import signal
 import time
 from pathlib import Path
@@ -36,13 +40,19 @@ import numpy as np
 import torch
 from torch import nn
 
-from ..tasks import Task, get_task
-from ..training import rng_state, set_rng_state
+from .._utils.io import atomic_safetensors, atomic_torch_save, atomic_write_json
+from .._utils.rng import rng_state, set_rng_state
+from .._utils.runtime import num_threads as _num_threads
+from .._utils.seeds import behaviour_seed
+from ..envs.tasks import Task, get_task
+from ._staging import move_into_place, remove_stale_staging, staging_dir
+from .errors import DatasetCorruptError, read_json, reason, safe_torch_load
 
 __all__ = [
     "POLICY_DIR",
     "make_actor_net",
     "load_policy",
+    "load_policy_card",
     "policy_path",
     "BatchedPolicy",
     "evaluate_policy",
@@ -96,8 +106,21 @@ class BatchedPolicy:
         return a.numpy().astype(np.float64)
 
 
+def _policy_fix(task: Task, path: Path) -> str:
+    if path.resolve().parent == POLICY_DIR:
+        return (f"restore the committed file (`git checkout -- {path.name}` in {POLICY_DIR}, or reinstall "
+                f"torchrl_lamo) or retrain it with `python -m torchrl_lamo.datasets train-policy {task.name}`")
+    return f"move it aside and pass another policy, or retrain with `python -m torchrl_lamo.datasets train-policy {task.name}`"
+
+
 def load_policy(task: Task | str, path: str | os.PathLike | None = None, deterministic: bool = False) -> BatchedPolicy:
-    """Load a committed (or given) actor checkpoint as a :class:`BatchedPolicy`."""
+    """Load a committed (or given) actor checkpoint as a :class:`BatchedPolicy`.
+
+    Raises:
+        FileNotFoundError: no file at the path.
+        DatasetCorruptError: the file is not a readable actor of this package (truncated,
+            empty, random bytes, other tensors, non-finite weights).
+    """
     from safetensors.torch import load_file
 
     task = get_task(task) if isinstance(task, str) else task
@@ -107,16 +130,36 @@ def load_policy(task: Task | str, path: str | os.PathLike | None = None, determi
             f"no behaviour policy for {task.name!r} at {st_path}; train one with "
             f"`python -m torchrl_lamo.datasets train-policy {task.name}`"
         )
+    fix = _policy_fix(task, st_path)
     try:
+        if st_path.stat().st_size == 0:
+            raise EOFError("the file is empty")
         state = load_file(str(st_path))
     except Exception as err:  # corrupt file
-        raise RuntimeError(f"could not read policy checkpoint {st_path}: {err}") from err
-    w0 = state["0.0.weight"]
-    wl = [k for k in state if k.endswith(".weight")]
-    last = state[sorted(wl, key=lambda k: int(k.split(".")[1]))[-1]]
-    net = make_actor_net(w0.shape[1], last.shape[0] // 2)
-    net.load_state_dict(state)
+        raise DatasetCorruptError(f"could not read the behaviour policy {st_path} ({reason(err)}); {fix}") from err
+    try:
+        w0 = state["0.0.weight"]
+        wl = [k for k in state if k.endswith(".weight")]
+        last = state[sorted(wl, key=lambda k: int(k.split(".")[1]))[-1]]
+        net = make_actor_net(w0.shape[1], last.shape[0] // 2)
+        net.load_state_dict(state)
+    except Exception as err:
+        raise DatasetCorruptError(f"the behaviour policy {st_path} is not an actor of this package "
+                                  f"({reason(err)}); {fix}") from err
+    if not all(bool(torch.isfinite(v).all()) for v in state.values()):
+        raise DatasetCorruptError(f"the behaviour policy {st_path} holds non-finite weights; {fix}")
     return BatchedPolicy(net, deterministic=deterministic)
+
+
+def load_policy_card(task: Task | str, path: str | os.PathLike | None = None) -> dict:
+    """The JSON card of a committed (or given) behaviour policy; a clear error if unreadable."""
+    task = get_task(task) if isinstance(task, str) else task
+    card_path = Path(path) if path is not None else policy_path(task)[1]
+    card = read_json(card_path, "behaviour policy card", _policy_fix(task, card_path))
+    if not isinstance(card, dict):
+        raise DatasetCorruptError(f"the behaviour policy card {card_path} is not a JSON object; "
+                                  f"{_policy_fix(task, card_path)}")
+    return card
 
 
 def _make_gym_env(env_id: str):
@@ -138,12 +181,8 @@ def evaluate_policy(
     Episode ``i`` is reset with seed ``seed + i``; action noise uses a torch
     generator seeded with ``seed``.
     """
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)  # small batched forwards: avoid thread-pool stalls on busy cores
-    try:
+    with _num_threads(1):  # small batched forwards: avoid thread-pool stalls on busy cores
         return _evaluate(policy, env_id, num_episodes, seed, max_steps)
-    finally:
-        torch.set_num_threads(threads)
 
 
 def _evaluate(policy, env_id, num_episodes, seed, max_steps):
@@ -217,28 +256,19 @@ def _versions() -> dict:
     }
 
 
+_CKPT_KEYS = ("loss", "opt_actor", "opt_q", "opt_alpha", "rng", "state")
+
+
 def _load_checkpoint(path: Path) -> dict:
     """Read a training checkpoint without unpickling code (tensors, numbers, strings only)."""
-    try:
-        return torch.load(path, weights_only=True, map_location="cpu")
-    except Exception as err:
-        raise RuntimeError(
-            f"could not read the SAC checkpoint {path} ({type(err).__name__}: {str(err).splitlines()[0]}). "
-            f"It is corrupt or was written by an older torchrl_lamo; move its folder aside to restart "
-            f"training, or pass another --workdir."
-        ) from err
-
-
-def _atomic_torch_save(obj, path: Path):
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
-
-
-def _atomic_json(obj, path: Path):
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=2))
-    os.replace(tmp, path)
+    fix = (f"it is corrupt or was written by an older torchrl_lamo; move its folder aside ({path.parent}) to "
+           "restart training, or pass another --workdir")
+    ck = safe_torch_load(path, "SAC checkpoint", fix)
+    missing = [k for k in _CKPT_KEYS if not isinstance(ck, dict) or k not in ck]
+    if missing or not isinstance(ck["state"], dict) or "frames" not in ck["state"]:
+        raise DatasetCorruptError(f"the SAC checkpoint {path} is not a checkpoint of this trainer "
+                                  f"(missing {missing or ['state.frames']}); {fix}")
+    return ck
 
 
 def train_policy(
@@ -271,14 +301,20 @@ def train_policy(
     Returns a summary dict; on success the actor (safetensors) and card (JSON) are
     written to ``out_dir`` (default: the package's ``policies/`` folder).
     """
-    from safetensors.torch import save_file
+    task = get_task(task_name)
+    with _num_threads(num_threads):
+        return _train_policy(task, steps, seed, workdir, out_dir, eval_every, eval_episodes, save_every,
+                             init_random_frames, frames_per_batch, batch_size, lr, band, eval_every_near,
+                             near_fraction, confirm_episodes)
+
+
+def _train_policy(task, steps, seed, workdir, out_dir, eval_every, eval_episodes, save_every, init_random_frames,
+                  frames_per_batch, batch_size, lr, band, eval_every_near, near_fraction, confirm_episodes):
     from tqdm.auto import tqdm
     from torchrl.collectors import Collector
     from torchrl.data import LazyTensorStorage, ReplayBuffer
     from torchrl.objectives import SoftUpdate
 
-    torch.set_num_threads(num_threads)
-    task = get_task(task_name)
     band = tuple(band) if band is not None else task.medium_band
     workdir = Path(workdir or Path("runs") / "behavior" / task.name)
     workdir.mkdir(parents=True, exist_ok=True)
@@ -310,24 +346,23 @@ def train_policy(
         state = ck["state"]
         state.setdefault("buffer_size", capacity)
         if rb_dir.exists():
-            rb.loads(rb_dir)
+            try:
+                rb.loads(rb_dir)
+            except Exception as err:
+                raise DatasetCorruptError(
+                    f"could not read the SAC replay buffer {rb_dir} ({reason(err)}); move the folder "
+                    f"{workdir} aside to restart training, or pass another --workdir") from err
         print(f"[train-policy] resumed {task.name} at {state['frames']} frames ({len(rb)} in buffer)")
     if state.get("done"):
         print(f"[train-policy] {task.name} already finished: {state.get('result')}")
         return state.get("result", {})
 
     def save_checkpoint():
-        tmp_rb = workdir / "replay_buffer.tmp"
-        if tmp_rb.exists():
-            shutil.rmtree(tmp_rb)
-        rb.dumps(tmp_rb)
-        old = workdir / "replay_buffer.old"
-        if rb_dir.exists():
-            os.replace(rb_dir, old)
-        os.replace(tmp_rb, rb_dir)
-        if old.exists():
-            shutil.rmtree(old)
-        _atomic_torch_save(
+        remove_stale_staging(workdir)
+        with staging_dir(workdir, "replay_buffer") as tmp:
+            rb.dumps(tmp / "rb")
+            move_into_place(tmp / "rb", rb_dir, replace=True)
+        atomic_torch_save(
             {
                 "loss": loss.state_dict(),
                 "opt_actor": opt_actor.state_dict(),
@@ -396,12 +431,13 @@ def train_policy(
             if metrics:
                 pbar.set_postfix(alpha=f"{metrics['alpha']:.3f}", last_eval=state["evals"][-1]["mean"] if state["evals"] else None)
             if state["frames"] >= state["next_eval"]:
-                rets = evaluate_policy(BatchedPolicy(net), task.env_id, eval_episodes, seed=10_000 + seed)
+                rets = evaluate_policy(BatchedPolicy(net), task.env_id, eval_episodes,
+                                       seed=behaviour_seed("policy_eval", seed))
                 ev = {"frames": state["frames"], "mean": float(rets.mean()), "std": float(rets.std()), "wall_s": state["wall_s"]}
                 near = ev["mean"] >= near_fraction * band[0]
                 state["next_eval"] = state["frames"] + (eval_every_near if near else eval_every)
                 state["evals"].append(ev)
-                _save_snapshot(net, workdir, state["frames"], save_file)
+                _save_snapshot(net, workdir, state["frames"])
                 logw.writerow([state["frames"], state["updates"], round(state["wall_s"], 1), ev["mean"], ev["std"],
                                metrics.get("alpha"), metrics.get("loss_q"), metrics.get("loss_actor")])
                 logf.flush()
@@ -411,12 +447,12 @@ def train_policy(
                     # 20 episodes of a high-variance policy are noisy (Hopper: std ~800, so the
                     # standard error is ~180): confirm on fresh seeds before stopping
                     conf = evaluate_policy(BatchedPolicy(net), task.env_id, confirm_episodes,
-                                           seed=40_000 + seed + state["frames"])
+                                           seed=behaviour_seed("confirmation", seed, state["frames"]))
                     ev["confirm_mean"], ev["confirm_episodes"] = float(conf.mean()), int(confirm_episodes)
                     tqdm.write(f"[train-policy] confirmation ({confirm_episodes} episodes): {conf.mean():.1f}")
                     confirmed = band[0] <= conf.mean() <= band[1]
                 if confirmed:
-                    result = _finish(task, net, state, ev, seed, out_dir, rets, save_file, band)
+                    result = _finish(task, net, state, ev, seed, out_dir, rets, band)
                     state["done"] = True
                     state["result"] = result
                     save_checkpoint()
@@ -440,14 +476,10 @@ def train_policy(
     return result or {"frames": state["frames"], "done": False, "last_eval": state["evals"][-1] if state["evals"] else None}
 
 
-def _save_snapshot(net, workdir: Path, frames: int, save_file) -> Path:
+def _save_snapshot(net, workdir: Path, frames: int) -> Path:
     """Keep the actor of every evaluation (~280 KB each) in ``workdir/snapshots``."""
-    snap = workdir / "snapshots"
-    snap.mkdir(exist_ok=True)
-    path = snap / f"actor_{frames:08d}.safetensors"
-    tmp = path.with_name(path.name + ".tmp")
-    save_file({k: v.detach().contiguous().clone() for k, v in net.state_dict().items()}, str(tmp))
-    os.replace(tmp, path)
+    path = workdir / "snapshots" / f"actor_{frames:08d}.safetensors"
+    atomic_safetensors(net.state_dict(), path)
     return path
 
 
@@ -459,8 +491,6 @@ def export_closest_snapshot(task_name: str, workdir=None, out_dir=None, eval_epi
     the one whose screened mean is closest to the centre. Its card records the
     selection, the screen and a fresh ``eval_episodes`` evaluation.
     """
-    from safetensors.torch import save_file
-
     task = get_task(task_name)
     workdir = Path(workdir or Path("runs") / "behavior" / task.name)
     out_dir = Path(out_dir) if out_dir is not None else POLICY_DIR
@@ -476,7 +506,7 @@ def export_closest_snapshot(task_name: str, workdir=None, out_dir=None, eval_epi
     screened = []
     for e in sorted(evals, key=lambda e: e["frames"]):
         pol = load_policy(task, snaps[e["frames"]])
-        r = evaluate_policy(pol, task.env_id, screen_episodes, seed=50_000 + seed)
+        r = evaluate_policy(pol, task.env_id, screen_episodes, seed=behaviour_seed("screening", seed))
         screened.append({"frames": e["frames"], "logged_mean": e["mean"], "screen_mean": float(r.mean()),
                          "screen_std": float(r.std())})
         print(f"[export] snapshot {e['frames']}: logged {e['mean']:.1f}, {screen_episodes}-episode "
@@ -484,39 +514,39 @@ def export_closest_snapshot(task_name: str, workdir=None, out_dir=None, eval_epi
     best = min(screened, key=lambda d: abs(d["screen_mean"] - centre))
     e = next(x for x in state["evals"] if x["frames"] == best["frames"])
     pol = load_policy(task, snaps[e["frames"]])
-    rets = evaluate_policy(pol, task.env_id, eval_episodes, seed=30_000 + seed)
+    final_seed = behaviour_seed("final", seed)
+    rets = evaluate_policy(pol, task.env_id, eval_episodes, seed=final_seed)
     st = dict(state)
     st["frames"], st["wall_s"] = e["frames"], e["wall_s"]
     st["updates"] = max(0, e["frames"] - 5000)
-    info = _finish(task, pol.net, st, e, seed, out_dir, rets, save_file, band, eval_seed=30_000 + seed,
+    info = _finish(task, pol.net, st, e, seed, out_dir, rets, band, eval_seed=final_seed,
                    note="closest snapshot to the band")
     info["selection"] = {
-        "rule": f"snapshot whose {screen_episodes}-episode mean (reset seeds {50_000 + seed}..) is closest "
+        "rule": f"snapshot whose {screen_episodes}-episode mean (reset seeds {behaviour_seed('screening', seed)}..) "
+                f"is closest "
                 f"to the band centre {centre}, among snapshots logged within {window} of it",
         "chosen_frames": e["frames"],
         "screen": screened,
         "training_frames_total": state["frames"],
     }
     info["eval_history"] = state["evals"]
-    _atomic_json(info, out_dir / f"{task.name}-medium.json")
+    atomic_write_json(out_dir / f"{task.name}-medium.json", info)
     return info
 
 
-def _finish(task, net, state, ev, seed, out_dir, rets, save_file, band, eval_seed=None, note="in band"):
+def _finish(task, net, state, ev, seed, out_dir, rets, band, eval_seed=None, note="in band"):
     from tqdm.auto import tqdm
 
-    eval_seed = 10_000 + seed if eval_seed is None else eval_seed
+    eval_seed = behaviour_seed("policy_eval", seed) if eval_seed is None else eval_seed
+    fresh_seed = behaviour_seed("fresh", seed)
     out_dir.mkdir(parents=True, exist_ok=True)
     st = out_dir / f"{task.name}-medium.safetensors"
     card = out_dir / f"{task.name}-medium.json"
-    tensors = {k: v.detach().contiguous().clone() for k, v in net.state_dict().items()}
-    tmp = st.with_name(st.name + ".tmp")
-    save_file(tensors, str(tmp), metadata={"task": task.name, "env_id": task.env_id})
-    os.chmod(tmp, 0o644)
-    os.replace(tmp, st)
-    det = evaluate_policy(BatchedPolicy(net, deterministic=True), task.env_id, len(rets), seed=10_000 + seed)
+    atomic_safetensors(net.state_dict(), st, metadata={"task": task.name, "env_id": task.env_id})
+    det = evaluate_policy(BatchedPolicy(net, deterministic=True), task.env_id, len(rets),
+                          seed=behaviour_seed("policy_eval", seed))
     # the stopping evaluation is selected for landing in the band; report a fresh one too
-    fresh = evaluate_policy(BatchedPolicy(net), task.env_id, len(rets), seed=20_000 + seed)
+    fresh = evaluate_policy(BatchedPolicy(net), task.env_id, len(rets), seed=fresh_seed)
     info = {
         "task": task.name,
         "env_id": task.env_id,
@@ -542,12 +572,12 @@ def _finish(task, net, state, ev, seed, out_dir, rets, save_file, band, eval_see
             "return_mean": float(fresh.mean()),
             "return_std": float(fresh.std()),
             "normalized_score": float(task.normalized_score(fresh.mean())),
-            "reset_seeds": f"{20_000 + seed}..{20_000 + seed + len(fresh) - 1}",
+            "reset_seeds": f"{fresh_seed}..{fresh_seed + len(fresh) - 1}",
         },
         "eval_deterministic": {"return_mean": float(det.mean()), "return_std": float(det.std())},
         "eval_history": state["evals"],
         "versions": _versions(),
     }
-    _atomic_json(info, card)
+    atomic_write_json(card, info)
     tqdm.write(f"[train-policy] {task.name}: {note} {tuple(band)} -> wrote {st} and {card}")
     return info

@@ -30,8 +30,10 @@ from tensordict import TensorDict
 from torchrl.data import ReplayBuffer, TensorStorage
 from torchrl.data.replay_buffers.samplers import Sampler
 
-from ..tasks import Task
-from .loader import load_minari_tensordict
+from .._utils.io import atomic_torch_save
+from ..envs.tasks import Task
+from .errors import DatasetCorruptError, safe_torch_load
+from .loader import check_values, load_minari_tensordict
 from .resolve import ResolvedDataset, resolve_dataset
 
 __all__ = ["LaMoReplayBuffer", "SegmentSampler", "SegmentStorage", "subsample_episodes"]
@@ -105,10 +107,17 @@ class SegmentSampler(Sampler):
         pass
 
     def dumps(self, path):
-        torch.save(self.state_dict(), os.path.join(path, "segment_sampler.pt"))
+        atomic_torch_save(self.state_dict(), os.path.join(path, "segment_sampler.pt"))
 
     def loads(self, path):
-        self.load_state_dict(torch.load(os.path.join(path, "segment_sampler.pt")))
+        f = os.path.join(path, "segment_sampler.pt")
+        fix = "delete it (or its folder) to start the sampler from its seed"
+        state = safe_torch_load(f, "segment sampler state", fix)
+        try:
+            self.load_state_dict(state)
+        except Exception as err:
+            raise DatasetCorruptError(f"could not restore the segment sampler state {f} (it holds no valid "
+                                      f"generator state); {fix}") from err
 
 
 class SegmentStorage(TensorStorage):
@@ -142,7 +151,7 @@ class LaMoReplayBuffer:
         batch_size: ``B``, segments per :meth:`sample`.
         return_scale: return-to-go divisor (default: the task's, 1000 for MuJoCo).
         max_ep_len: timesteps are clamped to ``max_ep_len - 1`` (default: the task's).
-        task: a :class:`~torchrl_lamo.tasks.Task` when it cannot be inferred.
+        task: a :class:`~torchrl_lamo.envs.Task` when it cannot be inferred.
         allow_download: let name resolution try the Minari remote.
 
     Attributes:
@@ -173,6 +182,7 @@ class LaMoReplayBuffer:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
         if isinstance(dataset, TensorDict):
             data, self.dataset_id, self.source = dataset, "<tensordict>", "tensordict"
+            check_values(data, "<tensordict>")  # a dataset loaded by name was checked by the loader
         else:
             resolved: ResolvedDataset = resolve_dataset(dataset, allow_download=allow_download)
             data = load_minari_tensordict(resolved)

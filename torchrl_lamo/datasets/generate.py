@@ -12,25 +12,33 @@ every episode ends with a real termination or the 1000-step time limit).
 The dataset is written with ``minari.create_dataset_from_buffers`` (HDF5,
 D4RL reference scores, eval env spec) into a temporary Minari root next to the
 destination and renamed into place at the end, so an interrupted run leaves
-nothing half-made; an existing dataset is never overwritten or deleted.
-Seeds and the policy card are stored in the dataset metadata.
+nothing half-made; an existing dataset is never overwritten or deleted. A staging
+folder left by a killed run (its pid is recorded in the name) is removed by the next
+generation into the same root. Seeds and the policy card are stored in the dataset metadata.
+
+The dataset id is :func:`~torchrl_lamo.datasets.resolve.generated_dataset_id`: the canonical
+``torchrl_lamo/<task>/medium-v0`` only for 1,000,000 transitions and seed 0, a sized id such
+as ``torchrl_lamo/hopper/medium-50k-seed0-v0`` otherwise.
 """
 from __future__ import annotations
 
 import json
 import os
-import shutil
-import tempfile
 import time
 from contextlib import contextmanager
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 
-from ..tasks import Task, get_task
-from .behavior import BatchedPolicy, load_policy, policy_path
-from .resolve import generated_dataset_id, minari_root
+from .._utils.runtime import num_threads
+from ..envs.tasks import Task, get_task
+from ._staging import move_into_place, remove_stale_staging, staging_dir
+from .resolve import CANONICAL_TRANSITIONS, generated_dataset_id, minari_root
+
+if TYPE_CHECKING:  # the SAC module is imported only when a policy is needed
+    from .behavior import BatchedPolicy
 
 __all__ = ["generate_dataset", "collect_episodes", "using_minari_root"]
 
@@ -50,7 +58,7 @@ def using_minari_root(path: str | os.PathLike):
 
 
 def collect_episodes(
-    policy: BatchedPolicy,
+    policy: "BatchedPolicy",
     env_id: str,
     transitions: int,
     seed: int = 0,
@@ -70,12 +78,8 @@ def collect_episodes(
     gen = torch.Generator().manual_seed(seed)
     # small batched forward passes: one thread avoids thread-pool stalls on busy cores
     # (measured 5 ms vs 0.05 ms per call with 2 threads while the other core was loaded)
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
+    with num_threads(1):
         return _collect(policy, env_id, transitions, seed, num_envs, progress, gen, gym, EpisodeBuffer, tqdm)
-    finally:
-        torch.set_num_threads(threads)
 
 
 def _collect(policy, env_id, transitions, seed, num_envs, progress, gen, gym, EpisodeBuffer, tqdm):
@@ -131,7 +135,7 @@ def _collect(policy, env_id, transitions, seed, num_envs, progress, gen, gym, Ep
 
 def generate_dataset(
     name: str = "hopper-medium",
-    transitions: int = 1_000_000,
+    transitions: int = CANONICAL_TRANSITIONS,
     seed: int = 0,
     out: str | os.PathLike | None = None,
     policy_file: str | os.PathLike | None = None,
@@ -148,7 +152,8 @@ def generate_dataset(
         out: Minari datasets root to write into (default ``$MINARI_DATASETS_PATH``
             or ``~/.minari/datasets``).
         policy_file: a policy checkpoint instead of the committed one.
-        dataset_id: Minari id (default ``torchrl_lamo/<task>/medium-v0``).
+        dataset_id: Minari id (default :func:`generated_dataset_id` of ``transitions`` and
+            ``seed``: ``torchrl_lamo/<task>/medium-v0`` only for 1M transitions and seed 0).
 
     Raises:
         FileExistsError: the dataset already exists (it is left untouched).
@@ -159,23 +164,25 @@ def generate_dataset(
     if transitions < 1:
         raise ValueError(f"transitions must be >= 1, got {transitions}")
     root = Path(out) if out is not None else minari_root()
-    dataset_id = dataset_id or generated_dataset_id(task)
+    dataset_id = dataset_id or generated_dataset_id(task, transitions, seed)
     final = root / dataset_id
     if final.exists():
         raise FileExistsError(
             f"{final} already exists; it was left untouched. Use it as is, pass --out DIR to write "
             "elsewhere, or remove that folder yourself to regenerate it."
         )
+    from .behavior import load_policy, load_policy_card, policy_path
+
     policy = load_policy(task, policy_file)
     st_path, card_path = policy_path(task)
-    card = json.loads(Path(card_path).read_text()) if policy_file is None and Path(card_path).exists() else {}
+    card = load_policy_card(task) if policy_file is None and Path(card_path).exists() else {}
     t0 = time.time()
     episodes = collect_episodes(policy, task.env_id, transitions, seed=seed, num_envs=num_envs, progress=progress)
     collect_s = time.time() - t0
     root.mkdir(parents=True, exist_ok=True)
-    tmp_root = Path(tempfile.mkdtemp(prefix=".tmp-torchrl_lamo-", dir=root))
-    keep = None
-    try:
+    remove_stale_staging(root)  # left by a killed generation (dead pid); a live run's folder is kept
+    keep: list[Path] = []
+    with staging_dir(root, "torchrl_lamo", keep) as tmp_root:
         with using_minari_root(tmp_root):
             import warnings
 
@@ -227,15 +234,11 @@ def generate_dataset(
             if ns and ns not in list_local_namespaces():
                 create_namespace(ns)
         if final.exists():
-            keep = tmp_root  # do not throw the new data away: tell the user where it is
+            keep.append(tmp_root)  # do not throw the new data away: tell the user where it is
             raise FileExistsError(
                 f"{final} appeared while generating (another process wrote it); it was left untouched. "
                 f"The new dataset is kept at {tmp_root / dataset_id}; use it with "
                 f"MINARI_DATASETS_PATH={tmp_root} or move it yourself."
             )
-        final.parent.mkdir(parents=True, exist_ok=True)
-        os.replace(tmp_root / dataset_id, final)
-    finally:
-        if keep is None:
-            shutil.rmtree(tmp_root, ignore_errors=True)
+        move_into_place(tmp_root / dataset_id, final)
     return final

@@ -21,36 +21,52 @@ layout (``batch_size=[N]``)::
 Every step of every episode is kept (no step is dropped at a time-limit end and
 no episode is shifted). The result is cached once, memory-mapped, under
 ``$TORCHRL_LAMO_CACHE`` (default ``~/.cache/torchrl_lamo``), keyed by the HDF5
-file's size and modification time, and written atomically (temporary folder,
-then rename).
+file's size and modification time, and written atomically (staging folder,
+then rename, :mod:`torchrl_lamo.datasets._staging`).
+
+Every load (fresh or from the cache) is checked once, vectorised, by :func:`check_values`:
+observations, actions and rewards must be finite and within :data:`VALUE_LIMITS`
+(``|observation| <= 1e6``, ``|action| <= 1e6``, ``|reward| <= 1e6``). Real MuJoCo ``-v5``
+data is orders of magnitude inside these limits (Hopper/Walker2d velocities are clipped to
+±10, HalfCheetah's stay below ~50, actions lie in [-1, 1], rewards per step below ~15); a
+value beyond them is a damaged or wrongly written file, and the
+:class:`~torchrl_lamo.datasets.errors.InvalidDataError` names the dataset, the episode and
+the field. Unreadable files raise :class:`DatasetCorruptError` naming the file and the fix;
+nothing is ever deleted.
 """
 from __future__ import annotations
 
 import hashlib
-import json
 import os
-import shutil
-import tempfile
 from pathlib import Path
 
 import numpy as np
 import torch
 from tensordict import TensorDict
 
+from .._utils.io import atomic_write_json
+from ._staging import move_into_place, remove_stale_staging, staging_dir
+from .errors import DatasetCorruptError, InvalidDataError, read_json, reason
 from .resolve import ResolvedDataset, resolve_dataset
 
-__all__ = ["load_minari_tensordict", "open_minari", "cache_root", "DatasetCorruptError"]
+__all__ = ["load_minari_tensordict", "open_minari", "cache_root", "check_values", "VALUE_LIMITS",
+           "DatasetCorruptError", "InvalidDataError"]
 
-_LOADER_VERSION = 1
+_LOADER_VERSION = 2  # 2: complete.json records every file's size
 
-
-class DatasetCorruptError(RuntimeError):
-    """Raised when a Minari dataset's files cannot be read."""
+VALUE_LIMITS = {"observation": 1e6, "action": 1e6, "reward": 1e6}
+"""Largest magnitude accepted per field (see the module docstring)."""
 
 
 def cache_root() -> Path:
     root = os.environ.get("TORCHRL_LAMO_CACHE")
     return Path(root) if root else Path.home() / ".cache" / "torchrl_lamo"
+
+
+def _regenerate_hint(resolved: ResolvedDataset) -> str:
+    name = resolved.task.name + "-medium" if resolved.task else "<name>"
+    return (f"nothing was changed: move the folder {resolved.path} aside and regenerate it "
+            f"(`python -m torchrl_lamo.datasets generate {name}`) or download it again")
 
 
 def open_minari(resolved: ResolvedDataset):
@@ -61,15 +77,18 @@ def open_minari(resolved: ResolvedDataset):
     if not (data / "metadata.json").exists() or not any(data.glob("main_data.*")):
         raise DatasetCorruptError(
             f"Minari dataset at {resolved.path} is incomplete (missing data/metadata.json or "
-            "data/main_data.*); nothing was changed. Remove it yourself and regenerate it with "
-            f"`python -m torchrl_lamo.datasets generate {resolved.task.name + '-medium' if resolved.task else '<name>'}`"
+            f"data/main_data.*); {_regenerate_hint(resolved)}"
         )
+    read_json(data / "metadata.json", "Minari metadata file", _regenerate_hint(resolved))
+    for f in data.glob("main_data.*"):
+        if f.is_file() and f.stat().st_size == 0:
+            raise DatasetCorruptError(f"could not open the Minari dataset file {f} (it is empty); "
+                                      f"{_regenerate_hint(resolved)}")
     try:
         return minari.MinariDataset(str(data))
     except Exception as err:
         raise DatasetCorruptError(
-            f"could not open the Minari dataset at {resolved.path}: {type(err).__name__}: {err}. "
-            "The files were left untouched; remove the folder and regenerate it."
+            f"could not open the Minari dataset at {resolved.path} ({reason(err)}); {_regenerate_hint(resolved)}"
         ) from err
 
 
@@ -90,15 +109,20 @@ def _flatten(x) -> np.ndarray:
     return arr.reshape(arr.shape[0], -1)
 
 
-def _build(ds) -> TensorDict:
+def _build(ds, resolved: ResolvedDataset | None = None) -> TensorDict:
+    where = f"the Minari dataset at {resolved.path}" if resolved is not None else "the Minari dataset"
+    fix = _regenerate_hint(resolved) if resolved is not None else "regenerate it"
     obs, nobs, act, rew, term, trunc, epi, step = [], [], [], [], [], [], [], []
     try:
         for ep in ds.iterate_episodes():
             o = _flatten(ep.observations)
             T = len(ep.rewards)
-            if o.shape[0] != T + 1:
+            if o.shape[0] != T + 1 or len(ep.actions) != T or len(ep.terminations) != T \
+                    or len(ep.truncations) != T:
                 raise DatasetCorruptError(
-                    f"episode {ep.id} has {o.shape[0]} observations for {T} steps (expected {T + 1})"
+                    f"{where}: episode {ep.id} has {o.shape[0]} observations, {len(ep.actions)} actions, "
+                    f"{len(ep.terminations)}/{len(ep.truncations)} terminations/truncations for {T} rewards "
+                    f"(expected {T + 1} observations, {T} of each other); {fix}"
                 )
             obs.append(o[:-1])
             nobs.append(o[1:])
@@ -108,12 +132,12 @@ def _build(ds) -> TensorDict:
             trunc.append(np.asarray(ep.truncations, dtype=bool))
             epi.append(np.full(T, ep.id, dtype=np.int64))
             step.append(np.arange(T, dtype=np.int64))
-    except DatasetCorruptError:
+    except (DatasetCorruptError, NotImplementedError):
         raise
     except Exception as err:
-        raise DatasetCorruptError(f"could not read the episodes: {type(err).__name__}: {err}") from err
+        raise DatasetCorruptError(f"could not read the episodes of {where} ({reason(err)}); {fix}") from err
     if not obs:
-        raise DatasetCorruptError("the dataset holds no episodes")
+        raise DatasetCorruptError(f"{where} holds no episodes; {fix}")
     f32 = lambda xs: torch.from_numpy(np.concatenate(xs).astype(np.float32))  # noqa: E731
     b = lambda xs: torch.from_numpy(np.concatenate(xs)).unsqueeze(-1)  # noqa: E731
     n = sum(len(x) for x in rew)
@@ -140,6 +164,52 @@ def _build(ds) -> TensorDict:
     )
 
 
+def _first_bad_row(x: torch.Tensor, limit: float) -> tuple[int, str] | None:
+    """The first row of ``x`` [N, ...] holding a non-finite or ``|x| > limit`` value, and which."""
+    x = x.reshape(x.shape[0], -1)
+    bad_nf = ~torch.isfinite(x).all(1)
+    bad_big = (x.abs() > limit).any(1) & ~bad_nf
+    rows_nf = torch.nonzero(bad_nf)
+    rows_big = torch.nonzero(bad_big)
+    first_nf = int(rows_nf[0]) if rows_nf.numel() else None
+    first_big = int(rows_big[0]) if rows_big.numel() else None
+    if first_nf is None and first_big is None:
+        return None
+    if first_big is None or (first_nf is not None and first_nf <= first_big):
+        return first_nf, "a non-finite value (nan or inf)"
+    return first_big, f"a value of magnitude {float(x[first_big].abs().max()):.3g} > {limit:g}"
+
+
+def check_values(td: TensorDict, name: str = "<tensordict>", fix: str = "") -> None:
+    """Reject non-finite or absurd observations, actions and rewards (one vectorised pass).
+
+    Raises :class:`InvalidDataError` naming the dataset ``name``, the episode (Minari id),
+    its step and the field. Keys absent from ``td`` are skipped."""
+    fields = (("observation", "observation", VALUE_LIMITS["observation"]),
+              (("next", "observation"), "next observation", VALUE_LIMITS["observation"]),
+              ("action", "action", VALUE_LIMITS["action"]),
+              (("next", "reward"), "reward", VALUE_LIMITS["reward"]))
+    keys = set(td.keys(include_nested=True))
+    for key, label, limit in fields:
+        if key not in keys:
+            continue
+        x = td.get(key)
+        x = x.as_tensor() if hasattr(x, "as_tensor") else torch.as_tensor(x)
+        if not x.is_floating_point():
+            continue
+        found = _first_bad_row(x, limit)
+        if found is None:
+            continue
+        row, what = found
+        ep = int(td.get("episode")[row]) if "episode" in keys else None
+        st = int(td.get("step")[row]) if "step" in keys else None
+        at = f"episode {ep}, step {st}" if ep is not None else f"row {row}"
+        raise InvalidDataError(
+            f"dataset {name}: {at} has {what} in field {label!r} (limits: finite, |x| <= {limit:g}); "
+            f"the data is damaged or was written wrongly{'; ' + fix if fix else ''}"
+        )
+
+
 def load_minari_tensordict(
     name_or_path: str | os.PathLike | ResolvedDataset,
     cache: bool = True,
@@ -159,28 +229,50 @@ def load_minari_tensordict(
     resolved = name_or_path if isinstance(name_or_path, ResolvedDataset) else resolve_dataset(
         name_or_path, allow_download=allow_download
     )
-    ds = None
+    name = f"{resolved.dataset_id} ({resolved.path})"
     if not cache:
-        return _build(open_minari(resolved))
+        td = _build(open_minari(resolved), resolved)
+        check_values(td, name, _regenerate_hint(resolved))
+        return td
     target = cache_root() / "minari" / resolved.dataset_id.replace("/", "__") / _fingerprint(resolved)
     if (target / "complete.json").exists():
-        try:
-            return TensorDict.load_memmap(target / "td")
-        except Exception:
-            pass  # a stale or damaged cache: rebuild it below (it is ours, not the user's data)
-    ds = open_minari(resolved)
-    td = _build(ds)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=".tmp-", dir=target.parent))
-    try:
+        return _load_cache(target, name, resolved)
+    td = _build(open_minari(resolved), resolved)
+    check_values(td, name, _regenerate_hint(resolved))  # bad data never reaches the cache
+    remove_stale_staging(target.parent)  # left by a killed build (dead pid)
+    with staging_dir(target.parent, "cache") as tmp:
         td.memmap(tmp / "td")
-        (tmp / "complete.json").write_text(
-            json.dumps({"dataset_id": resolved.dataset_id, "path": str(resolved.path), "transitions": td.shape[0]})
-        )
-        if target.exists():
-            shutil.rmtree(target)  # an incomplete cache folder of ours
-        os.replace(tmp, target)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
-    return TensorDict.load_memmap(target / "td")
+        files = {str(f.relative_to(tmp)): f.stat().st_size for f in sorted((tmp / "td").rglob("*")) if f.is_file()}
+        atomic_write_json(tmp / "complete.json", {"dataset_id": resolved.dataset_id, "path": str(resolved.path),
+                                                  "transitions": int(td.shape[0]), "files": files})
+        move_into_place(tmp, target, replace=True)  # an incomplete cache folder of ours is replaced
+    return _load_cache(target, name, resolved)
+
+
+_REQUIRED = ("observation", "action", "episode", "step", ("next", "observation"), ("next", "reward"),
+             ("next", "terminated"), ("next", "truncated"), ("next", "done"))
+
+
+def _load_cache(target: Path, name: str, resolved: ResolvedDataset) -> TensorDict:
+    fix = f"delete the cache folder {target} (it is rebuilt from the dataset on the next load)"
+    meta = read_json(target / "complete.json", "loader cache file", fix)
+    try:
+        files = meta.get("files") if isinstance(meta, dict) else None
+        if not isinstance(files, dict) or not files:
+            raise ValueError("complete.json lists no files")
+        for rel, size in files.items():  # before mapping: a short file would be zero-extended
+            f = target / rel
+            if not f.is_file() or f.stat().st_size != size:
+                raise ValueError(f"{f} is missing or has {f.stat().st_size if f.is_file() else 0} bytes, not {size}")
+        td = TensorDict.load_memmap(target / "td")
+        keys = set(td.keys(include_nested=True))
+        missing = [k for k in _REQUIRED if k not in keys]
+        if missing:
+            raise ValueError(f"missing entries {missing}")
+        n = meta.get("transitions") if isinstance(meta, dict) else None
+        if td.batch_dims != 1 or (n is not None and td.shape[0] != n):
+            raise ValueError(f"it holds {tuple(td.shape)} transitions, expected {n}")
+    except Exception as err:
+        raise DatasetCorruptError(f"could not read the loader cache {target / 'td'} ({reason(err)}); {fix}") from err
+    check_values(td, name, f"if the dataset itself is fine, {fix}; else {_regenerate_hint(resolved)}")
+    return td

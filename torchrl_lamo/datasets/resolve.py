@@ -6,33 +6,47 @@ A dataset name such as ``"hopper-medium"`` resolves, in order, to
    downloaded, else the one generated here, ``torchrl_lamo/hopper/medium-v0``;
 2. the Minari remote dataset ``mujoco/hopper/medium-v0`` (downloaded) when the
    network allows it (``allow_download=True``);
-3. otherwise a :class:`DatasetNotFoundError` that gives the exact
-   ``python -m torchrl_lamo.datasets generate ...`` command.
+3. otherwise a :class:`DatasetNotFoundError` that lists every place searched and gives
+   the exact ``python -m torchrl_lamo.datasets generate ...`` command.
 
 A Minari dataset id (``"mujoco/hopper/medium-v0"``) or the path of a Minari
 dataset directory (the folder holding ``data/``) is accepted as well.
 Local datasets live under ``$MINARI_DATASETS_PATH`` (default ``~/.minari/datasets``).
+
+Generated datasets are named by :func:`generated_dataset_id`: the canonical
+``torchrl_lamo/<task>/medium-v0`` only for the D4RL size (1,000,000 transitions) and data
+seed 0, a sized id (``torchrl_lamo/<task>/medium-50k-seed0-v0``) for anything else, so a
+small or differently seeded dataset never takes the name later runs expect. The name
+``"hopper-medium"`` resolves to the official or the canonical generated dataset only, never
+to a sized one (pass the sized id to use it). :func:`ensure_dataset` is the trainers' entry
+point: it resolves, and generates when asked to and allowed.
 """
 from __future__ import annotations
 
 import os
+import re
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from ..tasks import Task, get_task, known_datasets
+from ..envs.tasks import Task, get_task, known_datasets
+from .errors import DatasetNotFoundError, UnknownDatasetError
 
 __all__ = [
+    "CANONICAL_TRANSITIONS",
     "DatasetNotFoundError",
+    "UnknownDatasetError",
     "ResolvedDataset",
     "resolve_dataset",
+    "ensure_dataset",
     "minari_root",
     "generated_dataset_id",
+    "parse_generated_dataset_id",
     "remote_dataset_id",
 ]
 
-
-class DatasetNotFoundError(FileNotFoundError):
-    """Raised when a dataset name cannot be resolved locally or remotely."""
+CANONICAL_TRANSITIONS = 1_000_000
+"""Size of the canonical generated dataset (D4RL's medium datasets hold 1M transitions)."""
 
 
 @dataclass(frozen=True)
@@ -53,14 +67,46 @@ def minari_root() -> Path:
     return Path(root) if root else Path.home() / ".minari" / "datasets"
 
 
-def generated_dataset_id(task: Task | str) -> str:
-    task = get_task(task) if isinstance(task, str) else task
-    return f"torchrl_lamo/{task.name}/medium-v0"
+def _task(task: Task | str) -> Task:
+    return get_task(task) if isinstance(task, str) else task
+
+
+def generated_dataset_id(task: Task | str, transitions: int = CANONICAL_TRANSITIONS, seed: int = 0) -> str:
+    """The Minari id a generated dataset of ``transitions`` transitions and data ``seed`` gets.
+
+    ``torchrl_lamo/<task>/medium-v0`` for the canonical (1M transitions, seed 0) dataset;
+    ``torchrl_lamo/<task>/medium-<N//1000>k-seed<S>-v0`` when ``N`` is a multiple of 1000,
+    else ``torchrl_lamo/<task>/medium-<N>-seed<S>-v0``."""
+    task = _task(task)
+    n, s = int(transitions), int(seed)
+    if n < 1 or s < 0:
+        raise ValueError(f"transitions must be >= 1 and seed >= 0, got {transitions}, {seed}")
+    if n == CANONICAL_TRANSITIONS and s == 0:
+        return f"torchrl_lamo/{task.name}/medium-v0"
+    size = f"{n // 1000}k" if n % 1000 == 0 else str(n)
+    return f"torchrl_lamo/{task.name}/medium-{size}-seed{s}-v0"
+
+
+_SIZED = re.compile(r"^torchrl_lamo/(?P<task>[a-z0-9_]+)/medium(?:-(?P<n>\d+)(?P<k>k?)-seed(?P<seed>\d+))?-v0$")
+
+
+def parse_generated_dataset_id(dataset_id: str) -> tuple[Task, int, int] | None:
+    """``(task, transitions, seed)`` of an id made by :func:`generated_dataset_id`, else ``None``."""
+    m = _SIZED.match(str(dataset_id))
+    if not m:
+        return None
+    try:
+        task = get_task(m["task"])
+    except ValueError:
+        return None
+    if m["n"] is None:
+        return task, CANONICAL_TRANSITIONS, 0
+    n = int(m["n"]) * (1000 if m["k"] else 1)
+    return task, n, int(m["seed"])
 
 
 def remote_dataset_id(task: Task | str) -> str:
-    task = get_task(task) if isinstance(task, str) else task
-    return task.minari_remote_id
+    return _task(task).minari_remote_id
 
 
 def _is_minari_dir(path: Path) -> bool:
@@ -74,6 +120,8 @@ def _task_from_metadata(path: Path) -> Task | None:
         meta = json.loads((path / "data" / "metadata.json").read_text())
     except Exception:
         return None
+    if not isinstance(meta, dict):
+        return None
     env_id = None
     spec = meta.get("env_spec")
     if isinstance(spec, str):
@@ -81,8 +129,10 @@ def _task_from_metadata(path: Path) -> Task | None:
             env_id = json.loads(spec).get("id")
         except Exception:
             env_id = None
-    for cand in (env_id, meta.get("dataset_id", "").split("/")[1] if meta.get("dataset_id", "").count("/") >= 2 else None):
-        if cand:
+    did = meta.get("dataset_id", "")
+    did = did if isinstance(did, str) else ""
+    for cand in (env_id, did.split("/")[1] if did.count("/") >= 2 else None):
+        if cand and isinstance(cand, str):
             try:
                 return get_task(cand.split("-v")[0] if cand.lower().endswith("-v5") else cand)
             except ValueError:
@@ -90,14 +140,35 @@ def _task_from_metadata(path: Path) -> Task | None:
     return None
 
 
+def _generate_hint(task: Task | None) -> str:
+    name = f"{task.name}-medium" if task is not None else "hopper-medium"
+    return (f"generate it with `python -m torchrl_lamo.datasets generate {name}` (1M transitions from the "
+            "committed SAC behaviour policy; add --transitions N for a smaller, separately named one)")
+
+
+def _not_found(name: str, searched: list[str], task: Task | None, extra: str = "") -> DatasetNotFoundError:
+    return DatasetNotFoundError(
+        f"dataset {name!r} was not found; searched: {'; '.join(searched)}.{(' ' + extra) if extra else ''} "
+        f"To fix: check the name, set MINARI_DATASETS_PATH to the folder holding it, or {_generate_hint(task)}",
+        searched,
+    )
+
+
 def resolve_dataset(name: str | os.PathLike, allow_download: bool = True) -> ResolvedDataset:
-    """Resolve a dataset name, Minari id or path (see the module docstring)."""
+    """Resolve a dataset name, Minari id or path (see the module docstring).
+
+    Raises:
+        DatasetNotFoundError: nothing matched; the message lists every path and id tried.
+        UnknownDatasetError: (also a ``ValueError``) a name that is not a known dataset, a
+            Minari id or an existing path.
+    """
     p = Path(name)
     if p.exists():
         if not _is_minari_dir(p):
             raise DatasetNotFoundError(
                 f"{p} exists but is not a Minari dataset directory (expected {p}/data/metadata.json "
-                "and data/main_data.hdf5)"
+                "and data/main_data.hdf5); pass the folder that holds data/",
+                [str(p / "data" / "metadata.json"), str(p / "data" / "main_data.hdf5")],
             )
         import json
 
@@ -105,35 +176,93 @@ def resolve_dataset(name: str | os.PathLike, allow_download: bool = True) -> Res
             did = json.loads((p / "data" / "metadata.json").read_text()).get("dataset_id", p.name)
         except Exception:
             did = p.name
-        return ResolvedDataset(p, did, _task_from_metadata(p), "path")
+        return ResolvedDataset(p, str(did), _task_from_metadata(p), "path")
     name = str(name)
     root = minari_root()
-    if "/" in name:  # a Minari dataset id
-        local = root / name
-        if _is_minari_dir(local):
-            return ResolvedDataset(local, name, _task_from_metadata(local), "local")
-        if allow_download and _try_download(name):
-            return ResolvedDataset(root / name, name, _task_from_metadata(root / name), "remote")
-        raise DatasetNotFoundError(f"Minari dataset {name!r} is not under {root} and could not be downloaded")
+    if "/" in name or os.sep in name:  # a Minari dataset id, or the path of a missing folder
+        searched = [f"path {p.resolve()} (does not exist)"]
+        parsed = parse_generated_dataset_id(name)
+        if not p.is_absolute() and not name.startswith("."):
+            local = root / name
+            if _is_minari_dir(local):
+                return ResolvedDataset(local, name, _task_from_metadata(local), "local")
+            searched.append(f"Minari id {name} under {root}")
+            if allow_download and parsed is None:
+                if _try_download(name):
+                    return ResolvedDataset(root / name, name, _task_from_metadata(root / name), "remote")
+                searched.append(f"Minari remote {name} (not reachable or no such dataset)")
+        raise _not_found(name, searched, parsed[0] if parsed else None)
     try:
         task = get_task(name)
     except ValueError:
-        raise ValueError(
+        raise UnknownDatasetError(
             f"unknown dataset {name!r}; known datasets: {', '.join(known_datasets())} "
-            "(or pass a Minari dataset id such as 'mujoco/hopper/medium-v0', or a dataset directory)"
+            "(or pass a Minari dataset id such as 'mujoco/hopper/medium-v0', or a dataset directory); "
+            f"searched: known dataset names, path {p.resolve()} (does not exist)",
+            ["known dataset names", str(p.resolve())],
         ) from None
+    searched = []
     for did, source in ((remote_dataset_id(task), "local"), (generated_dataset_id(task), "generated")):
         if _is_minari_dir(root / did):
             return ResolvedDataset(root / did, did, task, source)
-    if allow_download and _try_download(remote_dataset_id(task)):
-        did = remote_dataset_id(task)
-        return ResolvedDataset(root / did, did, task, "remote")
-    raise DatasetNotFoundError(
-        f"dataset {name!r} was not found under {root} (looked for {remote_dataset_id(task)} and "
-        f"{generated_dataset_id(task)}) and the Minari remote is not reachable. Generate it here with:\n"
-        f"    python -m torchrl_lamo.datasets generate {task.name}-medium\n"
-        "(1M transitions from the committed SAC behaviour policy; add --transitions N for fewer)"
-    )
+        searched.append(str(root / did))
+    if allow_download:
+        if _try_download(remote_dataset_id(task)):
+            did = remote_dataset_id(task)
+            return ResolvedDataset(root / did, did, task, "remote")
+        searched.append(f"Minari remote {remote_dataset_id(task)} (not reachable)")
+    else:
+        searched.append("Minari remote (not tried: downloads disabled)")
+    raise _not_found(name, searched, task)
+
+
+def ensure_dataset(name: str, *, task: Task | str, generate_transitions: int | None, data_seed: int = 0,
+                   progress: bool = True) -> tuple[str, bool, float]:
+    """Resolve ``name`` for the trainers, generating it when asked and allowed.
+
+    Returns ``(dataset, generated_now, generation_seconds)``: ``dataset`` is the name or
+    Minari id to load (``LaMoReplayBuffer(dataset, allow_download=False)``).
+
+    Generates (from the committed behaviour policy) only when all of these hold:
+    ``name`` is exactly the task's canonical name (``"<task>-medium"``) or one of that
+    task's generated ids (:func:`generated_dataset_id`), nothing resolves locally, and
+    ``generate_transitions`` is set (for a canonical name: the size to generate, written
+    under its own sized id unless it is the canonical 1M / seed 0; for an id: the id's own
+    size and seed are used). With ``generate_transitions=None`` the Minari remote is tried
+    instead. Anything else that does not resolve raises :class:`DatasetNotFoundError`
+    listing what was searched.
+    """
+    task = _task(task)
+    name = str(name)
+    canonical = name == f"{task.name}-medium"
+    parsed = parse_generated_dataset_id(name)
+    own_id = parsed is not None and parsed[0].name == task.name
+    generatable = bool(generate_transitions) and (canonical or own_id)
+    try:
+        resolve_dataset(name, allow_download=not generate_transitions)
+        return name, False, 0.0
+    except UnknownDatasetError:
+        raise
+    except DatasetNotFoundError as err:
+        if not generatable:
+            raise
+        searched = err.searched
+    if canonical:
+        n, seed = int(generate_transitions), int(data_seed)
+        target = generated_dataset_id(task, n, seed)
+    else:
+        _, n, seed = parsed
+        target = name
+    root = minari_root()
+    if _is_minari_dir(root / target):
+        return target, False, 0.0
+    from .generate import generate_dataset
+
+    print(f"Dataset {name!r} not found (searched: {'; '.join(searched)}): generating {target} ({n} transitions, "
+          f"seed {seed}) from the committed behaviour policy...")
+    t0 = time.perf_counter()
+    generate_dataset(f"{task.name}-medium", transitions=n, seed=seed, dataset_id=target, progress=progress)
+    return target, True, time.perf_counter() - t0
 
 
 def _try_download(dataset_id: str) -> bool:

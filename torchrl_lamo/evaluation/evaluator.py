@@ -36,8 +36,8 @@ import numpy as np
 import torch
 from torchrl.envs import DoubleToFloat, GymWrapper, SerialEnv, TransformedEnv
 
-from .inference import LaMoInferenceWrapper
-from .tasks import Task, get_task
+from ..modules.inference import LaMoInferenceWrapper
+from ..envs.tasks import Task, get_task
 
 __all__ = ["Evaluator", "SeededReset", "episode_seeds", "make_eval_env", "parse_targets"]
 
@@ -128,7 +128,7 @@ class Evaluator:
     """Evaluate a return-conditioned actor on all target returns at once.
 
     Args:
-        task: a :class:`~torchrl_lamo.tasks.Task` or its name (``"hopper"``).
+        task: a :class:`~torchrl_lamo.envs.Task` or its name (``"hopper"``).
         targets: raw target returns (the paper's when ``None``).
         episodes: episodes per target return.
         context_len: ``K`` of the rolling context.
@@ -139,9 +139,10 @@ class Evaluator:
         device: device the actor lives on (the env batch is moved there).
         autocast_dtype: e.g. ``torch.bfloat16`` for CUDA autocast during the actor calls.
 
-    ``evaluate(actor)`` accepts a :class:`~torchrl_lamo.LaMoActor` or any module with a
-    ``config`` holding ``obs_dim``/``act_dim`` and a ``predict(rtg, obs, act, t, mask)``
-    returning ``[B, K, act_dim]`` (the baselines use small adapters of this shape).
+
+    ``evaluate(actor)`` accepts any return-conditioned TensorDict policy that writes
+    ``action_pred`` from a ``[B, K]`` context (see :class:`~torchrl_lamo.LaMoInferenceWrapper`):
+    a :class:`~torchrl_lamo.LaMoActor`, TorchRL's DT actor, a BC ``TensorDictModule``.
     """
 
     def __init__(
@@ -175,8 +176,12 @@ class Evaluator:
         self.device = torch.device(device)
         self.autocast_dtype = autocast_dtype
         self._seed_table: list[int] = [0] * self.n_envs
-        self._env = self._policy = self._dims = None
-        space = gym.make(self.task.env_id).action_space
+        self._env = self._policy = None
+        probe = gym.make(self.task.env_id)
+        space = probe.action_space
+        self.obs_dim = int(probe.observation_space.shape[-1])
+        self.act_dim = int(space.shape[-1])
+        probe.close()
         self.action_low = torch.as_tensor(space.low, dtype=torch.float32)
         self.action_high = torch.as_tensor(space.high, dtype=torch.float32)
 
@@ -226,10 +231,7 @@ class Evaluator:
         return (results, td) if return_rollout else results
 
     def _policy_and_env(self, actor):
-        cfg = actor.config
-        dims = (int(cfg.obs_dim), int(cfg.act_dim))
-        if self._env is None or self._dims != dims:
-            self.close()
+        if self._env is None:
             target = torch.tensor(self.targets, dtype=torch.float32).repeat_interleave(self.episodes)
             self._policy = LaMoInferenceWrapper(
                 actor,
@@ -238,6 +240,8 @@ class Evaluator:
                 return_scale=self.return_scale,
                 action_low=self.action_low,
                 action_high=self.action_high,
+                obs_dim=self.obs_dim,
+                act_dim=self.act_dim,
             )
             self._env = make_eval_env(
                 self.task.env_id,
@@ -248,7 +252,6 @@ class Evaluator:
                 max_steps=self.max_episode_steps,
                 device=self.device,
             )
-            self._dims = dims
         self._policy.actor = actor
         return self._policy, self._env
 
@@ -256,7 +259,7 @@ class Evaluator:
         """Close the cached evaluation envs."""
         if self._env is not None:
             self._env.close()
-        self._env = self._policy = self._dims = None
+        self._env = self._policy = None
 
     def _summarise(self, returns: np.ndarray, lengths: np.ndarray, seeds, wall: float, env_steps: int) -> list[dict]:
         out = []

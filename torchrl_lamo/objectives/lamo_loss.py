@@ -7,10 +7,11 @@ from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import dispatch
 from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule
 
-from .actor import LaMoActor
+from ..modules.actor import LaMoActor
 
 __all__ = ["LaMoLoss"]
 
@@ -31,7 +32,17 @@ class LaMoLoss(LossModule):
             language forward runs at all.
         language_batches: an iterable of ``LongTensor [n, T]`` token blocks (for
             example :class:`torchrl_lamo.datasets.LanguageCorpus` batches); one batch is
-            drawn per call. A batch can also be passed explicitly to :meth:`forward`.
+            drawn per call unless the input holds the ``language_input_ids`` key.
+
+    The language batch can travel with the RL batch under the ``language_input_ids`` key:
+    as a plain entry of a tensordict without batch dims (what ``@dispatch`` builds from
+    keyword tensors), or as non-tensor data of a ``[B, K]`` segment batch
+    (``batch.set_non_tensor("language_input_ids", ids)``), since its shape ``[n, T]`` is not
+    the segment batch's. Called with keyword tensors, the loss returns the tuple
+    ``(loss_action, loss_language, language_ce)``:
+
+    >>> loss_action, loss_language, ce = loss(return_to_go=rtg, observation=obs, action=act,
+    ...                                       timestep=t, mask=mask)  # doctest: +SKIP
         lm_chunk_size: tokens per logits chunk in the language loss (memory knob).
     """
 
@@ -43,13 +54,16 @@ class LaMoLoss(LossModule):
             action_target: dataset action ``[*B, K, act_dim]``. Default ``"action"``.
             action_pred: the actor's prediction. Default ``"action_pred"``.
             mask: valid-step mask ``[*B, K]``. Default ``"mask"``.
+            language_input_ids: token blocks ``[n, T]`` of the language term.
+                Default ``"language_input_ids"``.
         """
 
         action_target: NestedKey = "action"
         action_pred: NestedKey = "action_pred"
         mask: NestedKey = "mask"
+        language_input_ids: NestedKey = "language_input_ids"
 
-    default_keys = _AcceptedKeys
+    default_keys = _AcceptedKeys()
     tensor_keys: _AcceptedKeys
 
     def __init__(
@@ -82,19 +96,24 @@ class LaMoLoss(LossModule):
 
     @property
     def in_keys(self):
+        # The actor reads the action slot of its input; renaming the target renames that too.
         keys = set(self.actor_network.in_keys)
         keys.update([self.tensor_keys.action_target, self.tensor_keys.mask])
+        if self.lm_weight > 0:
+            keys.add(self.tensor_keys.language_input_ids)
         return sorted(keys, key=str)
 
     @property
     def out_keys(self):
         return ["loss_action", "loss_language", "language_ce"]
 
-    def forward(self, tensordict: TensorDictBase, language_input_ids: torch.Tensor | None = None) -> TensorDict:
+    @dispatch
+    def forward(self, tensordict: TensorDictBase) -> TensorDict:
         # Predict only on a shallow copy so the caller's batch is not mutated.
         td = self.actor_network(tensordict.copy())
-        pred = td.get(self.tensor_keys.action_pred)
-        target = tensordict.get(self.tensor_keys.action_target).to(pred.dtype)
+        # The loss is fp32 even under bf16 autocast (CPU autocast leaves a hand-written MSE in bf16).
+        pred = td.get(self.tensor_keys.action_pred).float()
+        target = tensordict.get(self.tensor_keys.action_target).float()
         mask = tensordict.get(self.tensor_keys.mask, None)
         if mask is None:
             mask = torch.ones(pred.shape[:-1], dtype=torch.bool, device=pred.device)
@@ -105,7 +124,7 @@ class LaMoLoss(LossModule):
         out = TensorDict(loss_action=loss_action, batch_size=[])
 
         if self.lm_weight > 0:
-            ids = language_input_ids if language_input_ids is not None else self._next_language_batch()
+            ids = self._language_batch(tensordict)
             ids = ids.to(pred.device, non_blocking=True)
             ce = self.actor_network.backbone.language_loss(ids, chunk_size=self.lm_chunk_size)
             out.set("loss_language", self.lm_weight * ce)
@@ -116,11 +135,15 @@ class LaMoLoss(LossModule):
             out.set("language_ce", zero)
         return out
 
-    def _next_language_batch(self) -> torch.Tensor:
+    def _language_batch(self, tensordict: TensorDictBase) -> torch.Tensor:
+        key = self.tensor_keys.language_input_ids
+        if key in tensordict.keys(include_nested=True):
+            ids = tensordict.get_non_tensor(key) if tensordict.is_non_tensor(key) else tensordict.get(key)
+            return torch.as_tensor(ids)
         if self._language_iter is None:
             raise RuntimeError(
-                "lm_weight > 0 but no language data: pass language_batches=... to LaMoLoss, call "
-                "set_language_batches(...), or pass language_input_ids to forward()."
+                f"lm_weight > 0 but no language data: put token blocks under {key!r} in the input, or pass "
+                "language_batches=... to LaMoLoss (or call set_language_batches(...))."
             )
         try:
             return next(self._language_iter)

@@ -1,10 +1,12 @@
-"""Task registry for the MuJoCo tasks of the LaMo paper.
+"""Task registry for the tasks of the LaMo paper.
 
 Each task is a frozen :class:`Task` dataclass with its gymnasium id, the D4RL
 reference returns used for normalised scores, the return-to-go scale, the
-maximum episode length and the paper's evaluation target returns.
+maximum episode length, the paper's evaluation target returns and the paper's
+per-task hyperparameters (:class:`PaperHyperparameters`, the paper's task table),
+which ``--preset paper`` of the examples reads.
 
->>> from torchrl_lamo.tasks import get_task
+>>> from torchrl_lamo.envs import get_task
 >>> task = get_task("hopper-medium")  # dataset names map to their task
 >>> task.env_id, round(task.normalized_score(1500.0), 1)
 ('Hopper-v5', 46.7)
@@ -13,7 +15,31 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-__all__ = ["Task", "TASKS", "get_task", "known_tasks", "known_datasets", "task_for_dataset"]
+__all__ = ["PaperHyperparameters", "Task", "TASKS", "get_task", "known_tasks", "known_datasets"]
+
+
+@dataclass(frozen=True)
+class PaperHyperparameters:
+    """One row of the paper's task table (LaMo, ICLR 2024, appendix).
+
+    Attributes:
+        lr: AdamW learning rate.
+        weight_decay: AdamW weight decay.
+        context_len: ``K``.
+        steps: optimiser steps.
+        score_window: fraction of the steps, at the end, whose evaluations the score averages
+            (last 20K of 100K -> 0.2).
+        batch_size: segments per step.
+        lora_rank: LoRA rank of each of Q, K, V.
+    """
+
+    lr: float = 1e-4
+    weight_decay: float = 1e-5
+    context_len: int = 20
+    steps: int = 100_000
+    score_window: float = 0.2
+    batch_size: int = 64
+    lora_rank: int = 16
 
 
 @dataclass(frozen=True)
@@ -29,6 +55,7 @@ class Task:
         max_ep_len: maximum episode length (time limit).
         target_returns: the paper's evaluation target returns (raw, unscaled).
         medium_band: return band of a D4RL-"medium" behaviour policy (low, high).
+        paper: the paper's hyperparameters for this task.
     """
 
     name: str
@@ -39,6 +66,7 @@ class Task:
     max_ep_len: int = 1000
     target_returns: tuple[float, ...] = ()
     medium_band: tuple[float, float] = (0.0, 0.0)
+    paper: PaperHyperparameters = PaperHyperparameters()
 
     def normalized_score(self, ret):
         """D4RL normalised score in percent: ``100 * (R - random) / (expert - random)``.
@@ -81,6 +109,8 @@ TASKS: dict[str, Task] = {
         ref_max_score=4592.3,
         target_returns=(5000.0, 4000.0, 3000.0, 2500.0),
         medium_band=(3000.0, 3500.0),
+        # The paper's task table: Walker2d is the MuJoCo task with weight decay 1e-4.
+        paper=PaperHyperparameters(weight_decay=1e-4),
     ),
 }
 
@@ -114,7 +144,3 @@ def get_task(name: str) -> Task:
         f"known datasets: {', '.join(known_datasets())}"
     )
 
-
-def task_for_dataset(name: str) -> Task:
-    """Return the task of a dataset name such as ``"walker2d-medium"``."""
-    return get_task(name)

@@ -1,4 +1,10 @@
-"""Running a :class:`LaMoActor` as a policy on TorchRL environments.
+"""Running a return-conditioned actor as a policy on TorchRL environments.
+
+The actor is any TensorDict module that reads a ``[*B, K]`` context (``return_to_go``,
+``observation``, ``action``, ``timestep``, ``mask``; it may ignore some) and writes
+``action_pred`` ``[*B, K, act_dim]``: a :class:`~torchrl_lamo.LaMoActor`, TorchRL's
+``DTActor`` in its ``ProbabilisticActor`` (run in deterministic mode), or a BC network in a
+``TensorDictModule``. No adapter is needed.
 
 The policy keeps a rolling context of the last ``K`` steps per environment. The
 context lives *in the tensordict* (under ``"lamo_context"``), declared to the env by
@@ -21,6 +27,7 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torchrl.data import Composite, Unbounded
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.envs.transforms import (
     Compose,
     DoubleToFloat,
@@ -30,16 +37,14 @@ from torchrl.envs.transforms import (
     TensorDictPrimer,
 )
 
-from .actor import LaMoActor
-
 __all__ = ["LaMoInferenceWrapper"]
 
 
 class LaMoInferenceWrapper(TensorDictModuleBase):
-    """Policy wrapper that turns a :class:`LaMoActor` into an env-stepping policy.
+    """Policy wrapper that turns a return-conditioned actor into an env-stepping policy.
 
     Args:
-        actor: the trained actor.
+        actor: the trained actor (a TensorDict module; see the module docstring).
         context_len: ``K``, the number of past steps the actor sees.
         target_return: desired episode return in raw reward units; a float, or a
             tensor broadcastable to the env batch (one target per env).
@@ -53,7 +58,7 @@ class LaMoInferenceWrapper(TensorDictModuleBase):
 
     def __init__(
         self,
-        actor: LaMoActor,
+        actor,
         *,
         context_len: int,
         target_return: float | torch.Tensor,
@@ -65,6 +70,9 @@ class LaMoInferenceWrapper(TensorDictModuleBase):
         episode_reward_key: NestedKey = "episode_reward",
         step_count_key: NestedKey = "step_count",
         context_key: str = "lamo_context",
+        obs_dim: int | None = None,
+        act_dim: int | None = None,
+        action_pred_key: NestedKey = "action_pred",
     ):
         super().__init__()
         if context_len < 1:
@@ -72,6 +80,10 @@ class LaMoInferenceWrapper(TensorDictModuleBase):
         if return_scale <= 0:
             raise ValueError(f"return_scale must be > 0, got {return_scale}.")
         self.actor = actor
+        cfg = getattr(actor, "config", None)
+        self.obs_dim = int(obs_dim if obs_dim is not None else cfg.obs_dim)
+        self.act_dim = int(act_dim if act_dim is not None else cfg.act_dim)
+        self.action_pred_key = action_pred_key
         self.context_len = int(context_len)
         self.return_scale = float(return_scale)
         self.set_target_return(target_return)
@@ -95,13 +107,12 @@ class LaMoInferenceWrapper(TensorDictModuleBase):
     # ------------------------------------------------------------------ env side
     def context_spec(self) -> Composite:
         """Spec of the per-env context the env must carry (batch dims added by the env)."""
-        cfg = self.actor.config
         K = self.context_len
         return Composite(
             {
                 self.context_key: Composite(
-                    observation=Unbounded(shape=(K, cfg.obs_dim), dtype=torch.float32),
-                    action=Unbounded(shape=(K, cfg.act_dim), dtype=torch.float32),
+                    observation=Unbounded(shape=(K, self.obs_dim), dtype=torch.float32),
+                    action=Unbounded(shape=(K, self.act_dim), dtype=torch.float32),
                     return_to_go=Unbounded(shape=(K, 1), dtype=torch.float32),
                     timestep=Unbounded(shape=(K,), dtype=torch.int64),
                     mask=Unbounded(shape=(K,), dtype=torch.bool),
@@ -154,24 +165,19 @@ class LaMoInferenceWrapper(TensorDictModuleBase):
         target = self.target_return.to(device)
         rtg = (target - ep_reward) / self.return_scale
 
-        cfg = self.actor.config
         nb = len(ctx.batch_size)
         new_ctx = TensorDict(
             observation=_push(ctx.get("observation"), obs.to(torch.float32), nb),
-            action=_push(ctx.get("action"), torch.zeros(*obs.shape[:-1], cfg.act_dim, device=device), nb),
+            action=_push(ctx.get("action"), torch.zeros(*obs.shape[:-1], self.act_dim, device=device), nb),
             return_to_go=_push(ctx.get("return_to_go"), rtg.to(torch.float32), nb),
             timestep=_push(ctx.get("timestep"), steps, nb),
             mask=_push(ctx.get("mask"), torch.ones(obs.shape[:-1], dtype=torch.bool, device=device), nb),
             batch_size=ctx.batch_size,
         )
-        pred = self.actor.predict(
-            new_ctx.get("return_to_go"),
-            new_ctx.get("observation"),
-            new_ctx.get("action"),
-            new_ctx.get("timestep"),
-            new_ctx.get("mask"),
-        )
-        action = pred[..., -1, :]
+        # The actor reads a copy: it must not write its prediction into the carried context.
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            pred = self.actor(new_ctx.clone(False)).get(self.action_pred_key)
+        action = pred[..., -1, :].to(torch.float32)
         if self.action_low is not None or self.action_high is not None:
             low = None if self.action_low is None else self.action_low.to(device)
             high = None if self.action_high is None else self.action_high.to(device)

@@ -1,0 +1,182 @@
+"""``torchrl_lamo._utils.precision``: the ``--precision`` choice and bf16 autocast numerics.
+
+The capability check (:func:`cpu_bf16_support`) is mocked to play CPUs with and without
+AMX-BF16 / AVX512-BF16; the bf16 arithmetic itself is never mocked.
+"""
+
+from __future__ import annotations
+
+import itertools
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from torchrl_lamo._utils import precision as P
+
+NO_BF16 = {"amx_bf16": False, "avx512_bf16": False, "avx512_core": True, "source": "mock"}
+AMX = {"amx_bf16": True, "avx512_bf16": True, "avx512_core": True, "source": "mock"}
+AVX512_BF16_ONLY = {"amx_bf16": False, "avx512_bf16": True, "avx512_core": True, "source": "mock"}
+
+# bf16 keeps 8 significant bits (relative step 2^-8 = 0.4%); the tiny model's loss is a mean
+# over ~70 squared errors and a CE over 30 tokens, so its rounding mostly averages out.
+# Measured here (AMX-BF16 Xeon, torch 2.13): relative loss difference 1.7e-3, flat-gradient
+# cosine 0.99999 (worst single parameter 0.99997). The bounds leave ~6x / ~75x margin.
+LOSS_RTOL = 1e-2
+GRAD_COSINE_MIN = 0.999
+
+
+def _mock_caps(monkeypatch, caps):
+    monkeypatch.setattr(P, "cpu_bf16_support", lambda: dict(caps))
+
+
+# --------------------------------------------------------------------------- resolution
+def test_choices_constant():
+    assert P.PRECISION_CHOICES == ("auto", "fp32", "bf16")
+
+
+def test_cpu_bf16_support_shape_and_speed():
+    import time
+
+    P.cpu_bf16_support.cache_clear()
+    t0 = time.perf_counter()
+    caps = P.cpu_bf16_support()
+    assert time.perf_counter() - t0 < 1.0
+    assert {"amx_bf16", "avx512_bf16", "avx512_core", "source"} <= set(caps)
+    assert all(isinstance(caps[k], bool) for k in ("amx_bf16", "avx512_bf16", "avx512_core"))
+
+
+@pytest.mark.parametrize("caps", [AMX, AVX512_BF16_ONLY])
+def test_auto_picks_bf16_on_a_cpu_with_native_bf16(monkeypatch, caps):
+    _mock_caps(monkeypatch, caps)
+    assert P.resolve_precision("auto", torch.device("cpu")) is torch.bfloat16
+    assert P.resolve_precision("auto", "cpu") is torch.bfloat16
+    assert P.resolve_precision("bf16", "cpu") is torch.bfloat16
+    assert P.resolve_precision("fp32", "cpu") is None
+
+
+def test_auto_picks_fp32_on_a_cpu_without_bf16(monkeypatch):
+    _mock_caps(monkeypatch, NO_BF16)
+    assert P.resolve_precision("auto", torch.device("cpu")) is None
+    assert P.resolve_precision("fp32", torch.device("cpu")) is None
+
+
+def test_bf16_on_a_cpu_without_it_is_a_one_line_error(monkeypatch):
+    _mock_caps(monkeypatch, NO_BF16)
+    with pytest.raises(ValueError) as err:
+        P.resolve_precision("bf16", torch.device("cpu"))
+    msg = str(err.value)
+    assert "\n" not in msg
+    assert "--precision bf16" in msg and "--precision fp32" in msg
+    assert "AMX-BF16" in msg and "AVX512-BF16" in msg
+
+
+def test_unknown_precision_lists_the_choices():
+    with pytest.raises(ValueError, match="auto, fp32, bf16"):
+        P.resolve_precision("fp16", "cpu")
+
+
+def test_cuda_without_bf16(monkeypatch):
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "is_bf16_supported", lambda *a, **k: False)
+    monkeypatch.setattr(torch.cuda, "get_device_name", lambda *a, **k: "Old GPU")
+    assert P.resolve_precision("auto", "cuda") is None
+    with pytest.raises(ValueError, match="--precision fp32"):
+        P.resolve_precision("bf16", "cuda")
+    monkeypatch.setattr(torch.cuda, "is_bf16_supported", lambda *a, **k: True)
+    assert P.resolve_precision("auto", "cuda") is torch.bfloat16
+
+
+def test_autocast_context():
+    import contextlib
+
+    assert isinstance(P.autocast(None, "cpu"), contextlib.nullcontext)
+    lin = torch.nn.Linear(4, 4)
+    with P.autocast(torch.bfloat16, torch.device("cpu")):
+        assert torch.is_autocast_enabled("cpu")
+        assert lin(torch.randn(2, 4)).dtype is torch.bfloat16
+    assert lin.weight.dtype is torch.float32  # master weights stay fp32
+    assert P.precision_name(None) == "fp32" and P.precision_name(torch.bfloat16) == "bf16"
+
+
+def test_cpu_autocast_fp32_ops_are_as_documented():
+    """What the module docstring says about which loss ops autocast keeps in fp32 on CPU."""
+    import torch.nn.functional as F
+
+    pred = torch.randn(8, 4)
+    with P.autocast(torch.bfloat16, "cpu"):
+        p = torch.nn.Linear(4, 4)(pred)
+        assert p.dtype is torch.bfloat16
+        assert F.mse_loss(p, torch.randn(8, 4)).dtype is torch.float32
+        assert F.cross_entropy(p, torch.zeros(8, dtype=torch.long)).dtype is torch.float32
+        # hand-written MSE with the target cast to the prediction's dtype stays bf16
+        assert (p - torch.randn(8, 4).to(p.dtype)).pow(2).sum().dtype is torch.bfloat16
+        assert (p.float() - torch.randn(8, 4)).pow(2).sum().dtype is torch.float32
+
+
+# --------------------------------------------------------------------------- numerics
+def _batch(B=4, K=6, obs=5, act=3):
+    g = torch.Generator().manual_seed(0)
+    td = TensorDict(
+        observation=torch.randn(B, K, obs, generator=g),
+        action=torch.rand(B, K, act, generator=g) * 2 - 1,
+        return_to_go=torch.rand(B, K, 1, generator=g),
+        timestep=torch.arange(3, 3 + K).expand(B, K).clone(),
+        mask=torch.ones(B, K, dtype=torch.bool),
+        batch_size=[B, K],
+    )
+    td["mask"][0, :2] = False
+    return td
+
+
+def _loss_and_grads(model, loss_fn, td, dtype):
+    model.zero_grad(set_to_none=True)
+    with P.autocast(dtype, "cpu"):
+        out = loss_fn(td)
+    # the loss terms in fp32, as callers should (LaMoLoss's action term is bf16 under CPU autocast)
+    loss = out["loss_action"].float() + out["loss_language"].float()
+    loss.backward()
+    grads = {n: (None if p.grad is None else p.grad.detach().clone()) for n, p in model.named_parameters()}
+    return loss.detach(), out["loss_action"].dtype, grads
+
+
+def test_bf16_autocast_matches_fp32_loss_and_grads():
+    from torchrl_lamo import LaMoActor, LaMoLoss
+
+    model = LaMoActor.from_pretrained("gpt2-tiny", obs_dim=5, act_dim=3, pretrained=False, seed=0).eval()
+    # LoRA B starts at zero, which zeroes LoRA A's gradient; perturb it so every trainable
+    # parameter gets a non-trivial gradient to compare.
+    with torch.no_grad():
+        for n, p in model.named_parameters():
+            if "lora_B" in n:
+                p.normal_(0.0, 0.02, generator=torch.Generator().manual_seed(1))
+    ids = torch.randint(0, model.backbone.lm.config.vocab_size, (2, 16), generator=torch.Generator().manual_seed(2))
+    loss_fn = LaMoLoss(model, lm_weight=0.1, language_batches=itertools.repeat(ids))
+    td = _batch()
+
+    loss32, dtype32, g32 = _loss_and_grads(model, loss_fn, td, None)
+    try:
+        loss16, dtype16, g16 = _loss_and_grads(model, loss_fn, td, torch.bfloat16)
+    except RuntimeError as err:  # only a CPU without bf16 *and* a failing CPU autocast may skip
+        caps = P.cpu_bf16_support()
+        if not (caps["amx_bf16"] or caps["avx512_bf16"]):
+            pytest.skip(f"no native bf16 on this CPU and CPU autocast failed: {err}")
+        raise
+
+    assert dtype32 is torch.float32
+    rel = abs(loss16.item() - loss32.item()) / abs(loss32.item())
+    assert rel < LOSS_RTOL, (loss32.item(), loss16.item(), rel)
+
+    # the same parameters get gradients; frozen ones stay None under both
+    assert {n for n, g in g32.items() if g is None} == {n for n, g in g16.items() if g is None}
+    frozen = {n for n, p in model.named_parameters() if not p.requires_grad}
+    assert frozen and all(g32[n] is None for n in frozen)
+    trainable = [n for n, p in model.named_parameters() if p.requires_grad]
+    assert trainable and all(g32[n] is not None and g16[n] is not None for n in trainable)
+    assert all(g16[n].dtype is torch.float32 for n in trainable)  # grads land on fp32 master weights
+    a = torch.cat([g32[n].flatten() for n in trainable])
+    b = torch.cat([g16[n].flatten() for n in trainable])
+    cos = torch.nn.functional.cosine_similarity(a, b, dim=0).item()
+    assert cos > GRAD_COSINE_MIN, cos
+    for p in model.parameters():
+        assert p.dtype is torch.float32

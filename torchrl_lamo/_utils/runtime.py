@@ -1,0 +1,71 @@
+"""What a result depends on (library versions, hardware), device choice and CPU thread settings."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import platform
+from collections.abc import Iterator
+from typing import Any
+
+__all__ = ["versions", "hardware", "resolve_device", "num_threads", "cuda_present"]
+
+_PACKAGES = ("torch", "torchrl", "tensordict", "transformers", "peft", "gymnasium", "mujoco", "minari",
+             "torchrl_lamo")
+
+
+def versions() -> dict[str, str | None]:
+    """Versions of Python and of the libraries a result depends on (``None``: not installed)."""
+    import importlib.metadata as md
+
+    out: dict[str, str | None] = {"python": platform.python_version()}
+    for pkg in _PACKAGES:
+        try:
+            out[pkg] = md.version(pkg)
+        except md.PackageNotFoundError:
+            out[pkg] = None
+    return out
+
+
+def hardware() -> dict[str, Any]:
+    import torch
+
+    info: dict[str, Any] = {"platform": platform.platform(), "cpu_count": os.cpu_count(),
+                            "torch_threads": torch.get_num_threads()}
+    if torch.cuda.is_available():
+        info["cuda_device"] = torch.cuda.get_device_name(0)
+    return info
+
+
+def resolve_device(name: str | None):
+    """``"auto"`` -> CUDA when available, else CPU; a clear error for an absent CUDA."""
+    import torch
+
+    if name in (None, "", "auto"):
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    dev = torch.device(name)
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"--device {name}: CUDA is not available on this machine; use --device cpu (or auto).")
+    return dev
+
+
+@contextlib.contextmanager
+def num_threads(n: int | None) -> Iterator[None]:
+    """Run the block with ``torch.set_num_threads(n)`` (``None``: unchanged), then restore."""
+    import torch
+
+    old = torch.get_num_threads()
+    if n:
+        torch.set_num_threads(int(n))
+    try:
+        yield
+    finally:
+        torch.set_num_threads(old)
+
+
+def cuda_present() -> bool:
+    """Whether an NVIDIA GPU is visible, without importing torch (the examples' default preset
+    is chosen before torch loads, so that ``--help`` is fast); torch has the last word on use."""
+    if os.environ.get("CUDA_VISIBLE_DEVICES", None) in ("", "-1"):
+        return False
+    return os.path.exists("/proc/driver/nvidia/version") or os.path.exists("/dev/nvidiactl")

@@ -1,0 +1,17 @@
+"""The model side of LaMo: LM backbones (loading, LoRA), the actor, and its env-stepping wrapper."""
+
+from .actor import LaMoActor, LaMoConfig, MLPActionHead, ResidualMLPEmbedding
+from .backbones import (
+    OFFLINE_BACKBONES,
+    SMOLLM2_NAME,
+    BackboneConfig,
+    LanguageBackbone,
+    load_backbone,
+    load_tokenizer,
+    smollm2_gguf_path,
+)
+from .inference import LaMoInferenceWrapper
+
+__all__ = ["LaMoActor", "LaMoConfig", "MLPActionHead", "ResidualMLPEmbedding", "OFFLINE_BACKBONES", "SMOLLM2_NAME",
+           "BackboneConfig", "LanguageBackbone", "load_backbone", "load_tokenizer", "smollm2_gguf_path",
+           "LaMoInferenceWrapper"]

@@ -1,0 +1,5 @@
+"""Losses (TorchRL ``LossModule``s)."""
+
+from .lamo_loss import LaMoLoss
+
+__all__ = ["LaMoLoss"]

@@ -1,0 +1,288 @@
+"""The examples' configuration: one base dataclass of the fields every offline trainer shares,
+parsed by ``transformers.HfArgumentParser`` (every field a ``--flag`` whose help is the
+field's ``metadata["help"]``; ``Literal`` fields get ``choices``), with presets and saved
+configs layered in one order:
+
+    dataclass defaults < --preset < --config FILE.yaml < explicit flags
+
+``--help`` shows the defaults that apply (the chosen or default preset's), and answers in about
+a second: nothing here imports torch. ``--resume DIR`` takes the run's saved config and lets
+only session options change. :meth:`BaseConfig.validate` checks every range and combination
+before any data, model or env is built; :func:`cli` turns a :class:`UsageError` into one
+line on stderr and exit code 2 (``--debug`` shows the traceback).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import importlib.util
+import json
+import math
+import os
+import sys
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+from .._utils.errors import UsageError
+
+__all__ = ["UsageError", "BaseConfig", "paper_task_row", "parse_config", "cli", "config_to_yaml", "load_config_file", "TrainingInterrupted",
+           "SESSION_FIELDS"]
+
+# Options of one invocation, not of the run: they may change on --resume and are never replayed.
+SESSION_FIELDS = ("device", "threads", "stop_after", "progress", "logger", "debug")
+_NOT_SAVED = ("resume", "overwrite", "stop_after", "config")
+
+
+class TrainingInterrupted(KeyboardInterrupt):
+    """SIGINT/SIGTERM stopped a run; exit with ``exit_code`` (128 + the signal number).
+
+    A ``KeyboardInterrupt``, so that library code catching ``Exception`` does not swallow it."""
+
+    def __init__(self, message: str, exit_code: int):
+        super().__init__(message)
+        self.exit_code = exit_code
+
+
+@dataclass
+class BaseConfig:
+    """Fields shared by every offline trainer of ``examples/``."""
+
+    # task and data
+    env: str = field(default="hopper", metadata={"help": "task: hopper, halfcheetah or walker2d"})
+    dataset: str | None = field(default=None, metadata={"help": "dataset name, Minari id or path (default <env>-medium)"})
+    ratio: float = field(default=1.0, metadata={"help": "fraction of whole trajectories kept, in (0, 1]"})
+    seed: int = field(default=0, metadata={"help": "seed of subsampling, sampler, init, dropout and eval episodes"})
+    generate_transitions: int | None = field(
+        default=None, metadata={"help": "if <env>-medium is missing, generate that many transitions under its own id"})
+    data_seed: int = field(default=0, metadata={"help": "seed of the dataset generation (when generating)"})
+    context_len: int = field(default=20, metadata={"help": "K, steps of context"})
+    # optimisation
+    steps: int = field(default=100_000, metadata={"help": "optimiser steps"})
+    batch_size: int = field(default=64, metadata={"help": "segments per step"})
+    lr: float = field(default=1e-4, metadata={"help": "learning rate"})
+    weight_decay: float = field(default=1e-5, metadata={"help": "weight decay"})
+    warmup_steps: int = field(default=2500, metadata={"help": "linear warm-up steps, then constant"})
+    grad_clip: float = field(default=0.25, metadata={"help": "global grad-norm clip (0: none)"})
+    # evaluation
+    eval_every: int = field(default=2500, metadata={"help": "evaluate every N steps (and at the end)"})
+    eval_episodes: int = field(default=20, metadata={"help": "episodes per target return"})
+    targets: str = field(default="paper", metadata={
+        "help": "comma-separated raw target returns, or paper / paper-ends / paper-min (the task's paper targets)"})
+    eval_max_steps: int = field(default=1000, metadata={"help": "maximum episode length in evaluation"})
+    # run
+    device: str = field(default="auto", metadata={"help": "auto, cpu, cuda or cuda:N"})
+    precision: Literal["auto", "fp32", "bf16"] = field(default="fp32", metadata={
+        "help": "autocast dtype of the forward passes: bf16 (CUDA, or CPUs with AMX/AVX512-BF16), fp32, or auto"})
+    threads: int | None = field(default=None, metadata={"help": "torch CPU threads"})
+    out: str | None = field(default=None, metadata={"help": "output folder (default runs/<algorithm>-<env>-r<ratio>-s<seed>)"})
+    resume: str | None = field(default=None, metadata={"help": "continue the stopped run in this folder"})
+    overwrite: bool = field(default=False, metadata={"help": "replace a run in --out"})
+    checkpoint_every: int | None = field(default=None, metadata={"help": "checkpoint every N steps (default eval_every)"})
+    log_every: int = field(default=10, metadata={"help": "log losses every N steps"})
+    logger: Literal["none", "csv", "tensorboard", "wandb", "mlflow"] = field(default="csv", metadata={
+        "help": "torchrl logger for every scalar, under <out>/logs (wandb and mlflow run offline)"})
+    stop_after: int | None = field(default=None, metadata={"help": "stop with a checkpoint after N steps"})
+    progress: bool = field(default=True, metadata={"help": "show the tqdm progress bar"})
+    debug: bool = field(default=False, metadata={"help": "show tracebacks of usage errors"})
+    preset: str | None = field(default=None, metadata={"help": "settings bundle; explicit flags override it"})
+    config: str | None = field(default=None, metadata={"help": "a saved config.yaml; explicit flags override it"})
+
+    # ------------------------------------------------------------------ checks
+    def validate(self) -> None:
+        """Every range and combination, before any work; raises :class:`UsageError` naming the flag."""
+        positive = ("steps", "batch_size", "context_len", "eval_every", "eval_episodes", "eval_max_steps",
+                    "log_every")
+        for name in positive:
+            _check(getattr(self, name) >= 1, name, getattr(self, name), "must be >= 1")
+        for name in ("checkpoint_every", "threads", "generate_transitions"):
+            v = getattr(self, name)
+            _check(v is None or v >= 1, name, v, "must be >= 1 (or omitted)")
+        _check(self.stop_after is None or self.stop_after >= 0, "stop_after", self.stop_after, "must be >= 0")
+        _check(0.0 < self.ratio <= 1.0, "ratio", self.ratio, "must be in (0, 1], e.g. 0.01")
+        _check(math.isfinite(self.lr) and self.lr > 0, "lr", self.lr, "must be > 0, e.g. 1e-4")
+        _check(self.weight_decay >= 0, "weight_decay", self.weight_decay, "must be >= 0")
+        _check(self.warmup_steps >= 0, "warmup_steps", self.warmup_steps, "must be >= 0")
+        _check(self.grad_clip >= 0, "grad_clip", self.grad_clip, "must be >= 0 (0: no clipping)")
+        if not str(self.targets).strip():
+            raise UsageError("--targets '': give raw returns such as '3600,1800', or paper / paper-ends / paper-min.")
+        from ..envs.tasks import get_task
+
+        try:
+            task = get_task(self.env)
+        except ValueError as err:
+            raise UsageError(f"--env {self.env}: {err}") from None
+        from ..evaluation.evaluator import parse_targets  # imports torch: after --help
+
+        try:
+            parse_targets(self.targets, task)
+        except ValueError as err:
+            raise UsageError(str(err)) from None
+        if self.device not in ("auto", "cpu") and not self.device.startswith("cuda"):
+            raise UsageError(f"--device {self.device}: choose auto, cpu, cuda or cuda:N.")
+        if self.logger in ("wandb", "mlflow", "tensorboard"):
+            pkg = {"tensorboard": "tensorboard", "wandb": "wandb", "mlflow": "mlflow"}[self.logger]
+            if importlib.util.find_spec(pkg) is None:
+                raise UsageError(f"--logger {self.logger} needs the {pkg} package: pip install {pkg} "
+                                 "(or use --logger csv).")
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def _flag(name: str) -> str:
+    return "--" + name.replace("_", "-")
+
+
+def _check(ok: bool, name: str, value, rule: str) -> None:
+    if not ok:
+        raise UsageError(f"{_flag(name)} {value}: {rule}.")
+
+
+def paper_task_row(env: str, *names: str) -> dict[str, Any]:
+    """The named values of the paper's task-table row for ``env`` (for a ``paper`` preset);
+    an unknown env gives no values (validation reports it)."""
+    from ..envs.tasks import get_task
+
+    try:
+        row = get_task(env).paper
+    except ValueError:
+        return {}
+    return {n: getattr(row, n) for n in names}
+
+
+# ---------------------------------------------------------------------- saved configs
+def config_to_yaml(cfg: BaseConfig) -> str:
+    """The run's config as YAML (what ``--config FILE`` reads back); session options left out."""
+    import yaml
+
+    values = {k: v for k, v in cfg.to_dict().items() if k not in _NOT_SAVED}
+    return "# torchrl_lamo run config: rerun with --config this-file --out NEW_DIR\n" + \
+        yaml.safe_dump(values, sort_keys=False)
+
+
+def load_config_file(path: str | os.PathLike, config_cls) -> dict[str, Any]:
+    """Read a YAML (or JSON) config; unknown fields are an error naming them."""
+    import yaml
+
+    path = Path(path)
+    try:
+        values = yaml.safe_load(path.read_text())
+    except OSError as err:
+        raise UsageError(f"--config {path}: cannot read it ({err.strerror}).") from None
+    except yaml.YAMLError as err:
+        raise UsageError(f"--config {path}: not valid YAML ({str(err).splitlines()[0]}).") from None
+    if not isinstance(values, dict):
+        raise UsageError(f"--config {path}: expected a mapping of field: value.")
+    fields = {f.name for f in dataclasses.fields(config_cls)}
+    unknown = sorted(set(values) - fields)
+    if unknown:
+        raise UsageError(f"--config {path}: unknown fields {', '.join(unknown)} for this script.")
+    return {k: v for k, v in values.items() if k not in _NOT_SAVED}
+
+
+def _saved_config(run_dir: str) -> dict[str, Any]:
+    path = Path(run_dir) / "results.json"
+    try:
+        return json.loads(path.read_text())["config"]
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        raise UsageError(f"--resume {run_dir}: cannot read the run's config from {path} ({err}); "
+                         "is this a run folder?") from None
+
+
+# ---------------------------------------------------------------------- parsing
+def parse_config(config_cls, presets: dict[str, dict], argv=None, *, description: str = "",
+                 default_preset: str | None = None):
+    """Build ``config_cls`` from ``argv`` (see the module docstring); returns the config.
+
+    ``presets`` maps a name to a dict of field values, or to a callable ``env -> dict`` for
+    presets that depend on the task (``--preset paper`` reads the paper's per-task table).
+    ``default_preset`` may be a callable returning the name (evaluated once).
+    The config is validated (:meth:`BaseConfig.validate`) before it is returned."""
+    from transformers import HfArgumentParser
+
+    argv = list(sys.argv[1:] if argv is None else argv)
+    pre = argparse.ArgumentParser(add_help=False)
+    pre.add_argument("--preset", default=None)
+    pre.add_argument("--config", default=None)
+    pre.add_argument("--resume", default=None)
+    pre.add_argument("--env", default=None)
+    known, _ = pre.parse_known_args(argv)
+    if known.preset is not None and known.preset not in presets:
+        raise UsageError(f"--preset {known.preset}: choose one of {', '.join(sorted(presets))}.")
+
+    parser = HfArgumentParser(config_cls, description=description)
+    fields = {f.name for f in dataclasses.fields(config_cls)}
+    values: dict[str, Any] = {}
+    if known.resume:
+        saved = _saved_config(known.resume)
+        values.update({k: v for k, v in saved.items() if k in fields and k not in _NOT_SAVED})
+    else:
+        preset = known.preset or (default_preset() if callable(default_preset) else default_preset)
+        if preset is not None:
+            bundle = presets[preset]
+            if callable(bundle):  # a preset that depends on the task (the paper's per-task table)
+                env = known.env or next(f.default for f in dataclasses.fields(config_cls) if f.name == "env")
+                bundle = bundle(env)
+            values.update(bundle)
+            values["preset"] = preset
+        if known.config:
+            values.update(load_config_file(known.config, config_cls))
+    parser.set_defaults(**values)
+    ns = parser.parse_args(argv)
+    explicit = _explicit_fields(parser, argv)
+    if known.resume:
+        bad = sorted(explicit - set(SESSION_FIELDS) - {"resume"})
+        if bad:
+            raise UsageError(
+                f"--resume {known.resume} continues that run with its own saved config; drop "
+                f"{', '.join(_flag(b) for b in bad)} (only {', '.join(_flag(k) for k in SESSION_FIELDS)} may change).")
+    cfg = config_cls(**{k: getattr(ns, k) for k in fields})
+    cfg.validate()
+    return cfg
+
+
+def _explicit_fields(parser: argparse.ArgumentParser, argv: list[str]) -> set[str]:
+    """Fields whose flag appears in ``argv`` (``--x``, ``--x=v``, ``--no-x``)."""
+    out = set()
+    for tok in argv:
+        if tok.startswith("--"):
+            action = parser._option_string_actions.get(tok.split("=", 1)[0])
+            if action is not None and action.dest != "help":
+                out.add(action.dest)
+    return out
+
+
+# ---------------------------------------------------------------------- entry point
+def cli(main: Callable[[list[str] | None], Any], argv=None) -> None:
+    """Run an example's ``main`` as a command: usage errors as one line and exit 2,
+    an interrupted run exits 130 (SIGINT) / 143 (SIGTERM) after printing how to resume."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    debug = "--debug" in argv
+    try:
+        main(argv)
+    except TrainingInterrupted as err:
+        print(str(err), file=sys.stderr)
+        sys.exit(err.exit_code)
+    except KeyboardInterrupt:
+        print("interrupted; a run that had saved a checkpoint continues with --resume <its --out>.",
+              file=sys.stderr)
+        sys.exit(130)
+    except UsageError as err:
+        if debug:
+            raise
+        print(f"error: {err}", file=sys.stderr)
+        sys.exit(2)
+    except Exception as err:  # data errors of the datasets package are the user's to fix too
+        if debug or not _is_user_error(err):
+            raise
+        print(f"error: {err}", file=sys.stderr)
+        sys.exit(2)
+
+
+def _is_user_error(err: Exception) -> bool:
+    names = {c.__name__ for c in type(err).__mro__}
+    return bool(names & {"DatasetNotFoundError", "DatasetCorruptError", "UsageError", "PolicyNotFoundError",
+                         "CorruptFileError"})

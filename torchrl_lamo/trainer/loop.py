@@ -1,0 +1,331 @@
+"""The optimisation loop's bookkeeping: the script owns the loop body, :class:`OfflineTrainer`
+owns everything around it.
+
+    trainer = OfflineTrainer(...)
+    for step in trainer.steps():          # resumes, evaluates, checkpoints, handles signals
+        losses = loss_module(data.sample())
+        trainer.update(losses)            # sum of loss_*, backward, clip, optimiser, schedule, log
+    results = trainer.finish()
+
+Exact resume from any interrupt: SIGINT/SIGTERM never stop a step half-way. The first signal
+during a training step only sets a flag; the step finishes, a checkpoint of that step is
+written, and :class:`TrainingInterrupted` is raised (exit 130 / 143 with the resume command).
+Evaluations do not change the model, and the state before one is saved before it starts, so
+a signal during an evaluation stops it at once and the resumed run redoes it. A second signal
+stops at once without saving; the previous checkpoint stays valid. ``kill -9`` loses at most
+the steps since the last checkpoint (``checkpoint_every``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import signal
+import time
+from collections.abc import Callable, Iterator, Mapping
+from typing import Any
+
+import torch
+
+from .._utils.rng import rng_state, set_rng_state
+from .config import TrainingInterrupted
+from .run_dir import CURVE, RunDir
+from .scoring import paper_score, plot_curve
+
+__all__ = ["OfflineTrainer", "TrainState", "GeneratorState"]
+
+
+@dataclasses.dataclass
+class TrainState:
+    """What the loop carries across checkpoints."""
+
+    step: int = 0
+    wall_time_s: float = 0.0
+    samples: int = 0
+    eval_time_s: float = 0.0
+    evals: list = dataclasses.field(default_factory=list)
+    train_log: list = dataclasses.field(default_factory=list)
+
+
+class GeneratorState:
+    """``state_dict``/``load_state_dict`` for a ``torch.Generator`` (checkpointed with the run)."""
+
+    def __init__(self, generator: torch.Generator):
+        self.generator = generator
+
+    def state_dict(self) -> dict:
+        return {"state": self.generator.get_state()}
+
+    def load_state_dict(self, sd: dict) -> None:
+        self.generator.set_state(sd["state"])
+
+
+class OfflineTrainer:
+    """Bookkeeping of one offline training run (see the module docstring).
+
+    Args:
+        run: the locked :class:`RunDir`.
+        model: the module that trains (``train()`` mode is set; its ``trainable_state``
+            is checkpointed).
+        optimizer, scheduler: the optimiser and its per-step LR schedule.
+        evaluate: ``evaluate(round_index) -> list[dict]`` (the evaluator's per-target rows).
+        trainable_state, load_trainable_state: what a checkpoint stores of the model
+            (default: the parameters that require grad, and ``load_state_dict(strict=False)``).
+        stateful: other objects with ``state_dict``/``load_state_dict`` to checkpoint
+            (the segment sampler, a language-stream generator, ...).
+        header: ``header() -> dict`` of the results' static part (config, data, params).
+        steps, eval_every, batch_size, grad_clip, checkpoint_every, log_every: the schedule.
+        score_window: fraction of the final steps the paper score averages.
+        stop_after: stop with a checkpoint after that many steps in this invocation.
+        logger: a torchrl ``Logger`` (or ``None``).
+        autocast_dtype: dtype of ``torch.autocast`` around the loss (``None``: fp32).
+        device: the device of the model.
+        resume: continue from the checkpoint in ``run``.
+    """
+
+    def __init__(self, *, run: RunDir, model: torch.nn.Module, optimizer: torch.optim.Optimizer, scheduler,
+                 evaluate: Callable[[int], list[dict]], header: Callable[[], dict],
+                 steps: int, eval_every: int, batch_size: int, grad_clip: float | None = 0.25,
+                 checkpoint_every: int | None = None, log_every: int = 10, score_window: float = 0.2,
+                 stop_after: int | None = None, logger=None, autocast_dtype: torch.dtype | None = None,
+                 device: torch.device = torch.device("cpu"), stateful: Mapping[str, Any] | None = None,
+                 trainable_state: Callable[[], dict] | None = None,
+                 load_trainable_state: Callable[[dict], None] | None = None,
+                 resume: bool = False, progress: bool = True, name: str = "run"):
+        self.run, self.model, self.optimizer, self.scheduler = run, model, optimizer, scheduler
+        self.evaluate_fn, self.header = evaluate, header
+        self.total_steps, self.eval_every, self.batch_size = int(steps), int(eval_every), int(batch_size)
+        self.grad_clip, self.log_every, self.score_window = grad_clip, int(log_every), float(score_window)
+        self.checkpoint_every = int(checkpoint_every or eval_every)
+        self.stop_after, self.logger, self.device = stop_after, logger, torch.device(device)
+        self.autocast_dtype, self.progress, self.name = autocast_dtype, progress, name
+        self.stateful = dict(stateful or {})
+        self._trainable_state = trainable_state or self._default_trainable_state
+        self._load_trainable_state = load_trainable_state or (lambda sd: model.load_state_dict(sd, strict=False))
+        self._params = [p for g in optimizer.param_groups for p in g["params"]]
+        self.state = TrainState()
+        self._signal: int | None = None
+        self._phase = "setup"
+        self._updated = False
+        self._t_step = 0.0
+        self._session_steps = 0
+        self._bar = None
+        self.last_score: float | None = None
+        if resume:
+            self._load()
+
+    # ------------------------------------------------------------------ public
+    def autocast(self):
+        """The autocast context of the forward pass (a no-op in fp32)."""
+        if self.autocast_dtype is None:
+            import contextlib
+
+            return contextlib.nullcontext()
+        return torch.autocast(self.device.type, dtype=self.autocast_dtype)
+
+    def steps(self) -> Iterator[int]:
+        """Yield the index of each step still to train; evaluate and checkpoint in between."""
+        from tqdm.auto import tqdm
+
+        st = self.state
+        old = self._install_signal_handlers()
+        self.model.train()
+        self._bar = tqdm(total=self.total_steps, initial=st.step, desc=self.name, disable=not self.progress,
+                         dynamic_ncols=True)
+        self.last_score = max((e["normalized_score"] for e in st.evals if e["step"] == st.step), default=None)
+        try:
+            while True:
+                self._raise_if_signalled()
+                if self._eval_pending():
+                    self._evaluate_and_save()
+                if st.step >= self.total_steps:
+                    break
+                if self.stop_after is not None and self._session_steps >= self.stop_after:
+                    self._save()
+                    print(f"[{self.name}] stopped at step {st.step}/{self.total_steps} (--stop-after); "
+                          f"continue with --resume {self.run.path}")
+                    return
+                self._phase, self._updated = "train", False
+                self._t_step = time.perf_counter()
+                yield st.step
+                if not self._updated:
+                    raise RuntimeError("call trainer.update(losses) once in every step of the loop.")
+                self._phase = "between"
+                self._raise_if_signalled()
+                if not self._is_eval_step(st.step) and st.step % self.checkpoint_every == 0:
+                    self._save()
+        finally:
+            self._bar.close()
+            self._restore_signal_handlers(old)
+            self._phase = "done"
+
+    def update(self, losses: Mapping[str, torch.Tensor]) -> torch.Tensor:
+        """One optimiser step on the sum of the ``loss_*`` entries; logs every ``log_every`` steps."""
+        st = self.state
+        total = sum(v for k, v in losses.items() if k.startswith("loss_"))
+        self.optimizer.zero_grad(set_to_none=True)
+        total.backward()
+        grad_norm = None
+        if self.grad_clip:
+            grad_norm = torch.nn.utils.clip_grad_norm_(self._params, self.grad_clip)
+        self.optimizer.step()
+        self.scheduler.step()
+        st.step += 1
+        st.samples += self.batch_size
+        st.wall_time_s += time.perf_counter() - self._t_step
+        self._session_steps += 1
+        self._updated = True
+        if st.step % self.log_every == 0 or st.step == self.total_steps:
+            row = {"step": st.step, "lr": self.scheduler.get_last_lr()[0]}
+            row.update({k: float(v.detach()) for k, v in losses.items()})
+            if grad_norm is not None:
+                row["grad_norm"] = float(grad_norm)
+            st.train_log.append(row)
+            self._log_scalars({k: v for k, v in row.items() if k != "step"}, st.step, prefix="train/")
+            self._bar.set_postfix(loss=f"{row.get('loss_action', float(total.detach())):.4f}",
+                                  score="-" if self.last_score is None else f"{self.last_score:.1f}")
+        self._bar.update(1)
+        return total
+
+    def results(self, finished: bool) -> dict:
+        st = self.state
+        ps = paper_score(st.evals, self.total_steps, self.score_window)
+        last = st.train_log[-1] if st.train_log else {}
+        wall = st.wall_time_s
+        return {
+            **self.header(),
+            "finished": finished,
+            "evals": st.evals,
+            "score": ps["score"],
+            "score_detail": ps,
+            "train": {
+                "steps": st.step, "total_steps": self.total_steps, "wall_time_s": wall,
+                "samples_per_s": st.samples / wall if wall > 0 else None,
+                "steps_per_s": st.step / wall if wall > 0 else None,
+                "eval_time_s": st.eval_time_s,
+                "final_loss_action": last.get("loss_action"),
+                "final_loss_language": last.get("loss_language"),
+                "autocast_dtype": None if self.autocast_dtype is None else str(self.autocast_dtype).split(".")[-1],
+            },
+            "train_log": st.train_log,
+        }
+
+    def finish(self) -> dict:
+        """Results of the run; when all steps are done, the finished ``results.json`` and figure."""
+        finished = self.state.step >= self.total_steps
+        res = self.results(finished=finished)
+        if finished:
+            self.run.write_results(res)
+            plot_curve(res, self.run.path / CURVE)
+        if self.logger is not None:
+            self.logger.close() if hasattr(self.logger, "close") else None
+        return res
+
+    # ------------------------------------------------------------------ evaluation
+    def _is_eval_step(self, step: int) -> bool:
+        return step > 0 and (step == self.total_steps or step % self.eval_every == 0)
+
+    def _eval_pending(self) -> bool:
+        st = self.state
+        return self._is_eval_step(st.step) and not any(e["step"] == st.step for e in st.evals)
+
+    def _evaluate_and_save(self) -> None:
+        st = self.state
+        self._save()  # a signal during the evaluation then resumes from exactly here
+        self._phase = "eval"
+        t0 = time.perf_counter()
+        rows = self.evaluate_fn(st.step // self.eval_every)
+        self._phase = "between"
+        st.eval_time_s += time.perf_counter() - t0
+        st.evals.extend({"step": st.step, **r} for r in rows)  # only once the whole round is done
+        self.last_score = max(r["normalized_score"] for r in rows)
+        for r in rows:
+            self._log_scalars({f"target_{r['target_return']:g}": r["normalized_score"]}, st.step, prefix="eval/")
+        self._bar.set_postfix(score=f"{self.last_score:.1f}")
+        self._save()
+        plot_curve(self.results(False), self.run.path / CURVE)
+
+    # ------------------------------------------------------------------ checkpoints
+    def _default_trainable_state(self) -> dict:
+        names = {n for n, p in self.model.named_parameters() if p.requires_grad}
+        return {n: t for n, t in self.model.state_dict().items() if n in names}
+
+    def _save(self) -> None:
+        # No signal may cut a save in half (weights written, state not): they are only recorded.
+        phase, self._phase = self._phase, "saving"
+        try:
+            self._write_checkpoint()
+        finally:
+            self._phase = phase
+
+    def _write_checkpoint(self) -> None:
+        st = self.state
+        state = {
+            "step": st.step,
+            "optimizer": self.optimizer.state_dict(),
+            "scheduler": self.scheduler.state_dict(),
+            "stateful": {k: v.state_dict() for k, v in self.stateful.items()},
+            "rng": rng_state(),
+            "train_state_json": json.dumps(dataclasses.asdict(st)),
+        }
+        if self.logger is not None and hasattr(self.logger, "state_dict"):
+            try:
+                state["logger_json"] = json.dumps(self.logger.state_dict(), default=str)
+            except Exception:  # noqa: BLE001 - a logger without a JSON-able state resumes fresh
+                pass
+        self.run.save_checkpoint(self._trainable_state(), state, {"format": "torchrl_lamo trainable weights",
+                                                                   "name": self.name})
+        self.run.write_results(self.results(finished=False))
+
+    def _load(self) -> None:
+        weights, saved = self.run.load_checkpoint()
+        self._load_trainable_state(weights)
+        self.optimizer.load_state_dict(saved["optimizer"])
+        self.scheduler.load_state_dict(saved["scheduler"])
+        for k, v in self.stateful.items():
+            v.load_state_dict(saved["stateful"][k])
+        set_rng_state(saved["rng"])
+        self.state = TrainState(**json.loads(saved["train_state_json"]))
+
+    # ------------------------------------------------------------------ signals
+    def _install_signal_handlers(self) -> dict:
+        old = {}
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            try:
+                old[sig] = signal.signal(sig, self._on_signal)
+            except ValueError:  # not the main thread: default behaviour
+                pass
+        return old
+
+    @staticmethod
+    def _restore_signal_handlers(old: dict) -> None:
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
+
+    def _on_signal(self, signum, frame) -> None:
+        first = self._signal is None
+        self._signal = signum
+        if self._phase == "saving" or (first and self._phase in ("train", "between")):
+            if first:
+                print(f"\n[{self.name}] {signal.Signals(signum).name}: finishing this step, then saving a "
+                      "checkpoint (send it again to stop at once without saving this step).", flush=True)
+            return
+        # A second signal, or one during an evaluation (whose starting state is on disk).
+        raise TrainingInterrupted(
+            f"[{self.name}] {signal.Signals(signum).name}: stopped at once; the checkpoint on disk is the last "
+            f"complete one. Continue with --resume {self.run.path}", 128 + signum)
+
+    def _raise_if_signalled(self) -> None:
+        if self._signal is None:
+            return
+        self._save()
+        raise TrainingInterrupted(
+            f"[{self.name}] {signal.Signals(self._signal).name}: stopped at step {self.state.step}/"
+            f"{self.total_steps}, checkpoint saved. Continue with --resume {self.run.path}", 128 + self._signal)
+
+    def _log_scalars(self, values: dict, step: int, prefix: str) -> None:
+        if self.logger is None:
+            return
+        for k, v in values.items():
+            if v is not None:
+                self.logger.log_scalar(prefix + k, float(v), step=step)

@@ -1,0 +1,74 @@
+"""The paper's score of a run and the run's figure (``curve.png``)."""
+
+from __future__ import annotations
+
+import os
+from typing import Any
+
+import numpy as np
+
+from .._utils.io import atomic_path
+
+__all__ = ["paper_score", "plot_curve"]
+
+
+def paper_score(evals: list[dict], total_steps: int, window: float = 0.2) -> dict[str, Any]:
+    """The paper's score: per target, the mean normalised score over the evaluations in the
+    last ``window`` fraction of training (``step > (1 - window) * total_steps``; the last
+    evaluation alone if none falls there); ``score`` is the best target's value."""
+    if not evals:
+        return {"score": None, "best_target": None, "per_target": {}, "window_start_step": None}
+    start = (1.0 - window) * total_steps
+    per_target: dict[str, float] = {}
+    for tgt in sorted({e["target_return"] for e in evals}):
+        rows = [e for e in evals if e["target_return"] == tgt]
+        inside = [e for e in rows if e["step"] > start] or [max(rows, key=lambda e: e["step"])]
+        per_target[f"{float(tgt):g}"] = float(np.mean([e["normalized_score"] for e in inside]))
+    best = max(per_target, key=per_target.get)
+    return {"score": per_target[best], "best_target": float(best), "per_target": per_target,
+            "window_start_step": start}
+
+
+def plot_curve(results: dict, path: str | os.PathLike) -> None:
+    """Normalised score vs step per target (left) and the training losses (right)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4))
+    evals = results.get("evals", [])
+    for tgt in sorted({e["target_return"] for e in evals}):
+        rows = sorted((e for e in evals if e["target_return"] == tgt), key=lambda e: e["step"])
+        steps = [e["step"] for e in rows]
+        mean = np.array([e["normalized_score"] for e in rows])
+        std = np.array([e.get("normalized_std", 0.0) for e in rows])
+        ax1.plot(steps, mean, marker="o", label=f"target {tgt:g}")
+        ax1.fill_between(steps, mean - std, mean + std, alpha=0.15)
+    ax1.set_xlabel("training step")
+    ax1.set_ylabel("D4RL normalised score (%)")
+    title = results.get("config", {}).get("name", "run")
+    score = results.get("score")
+    ax1.set_title(f"{title}: score {score:.1f}" if isinstance(score, (int, float)) else title)
+    if evals:
+        ax1.legend(fontsize=8)
+    ax1.grid(alpha=0.3)
+    log = results.get("train_log", [])
+    if log:
+        steps = [r["step"] for r in log]
+        for key in ("loss_action", "loss_language"):
+            vals = [r.get(key) for r in log]
+            if any(v for v in vals):
+                ax2.plot(steps, vals, label=key)
+        ax2.set_yscale("log")
+        ax2.legend(fontsize=8)
+    ax2.set_xlabel("training step")
+    ax2.set_ylabel("loss")
+    ax2.set_title("training losses")
+    ax2.grid(alpha=0.3)
+    fig.tight_layout()
+    try:
+        with atomic_path(path, suffix=".png") as tmp:
+            fig.savefig(tmp, dpi=110, format="png")
+    finally:
+        plt.close(fig)
