@@ -16,7 +16,7 @@ setup(
         "torchrl>=0.15",
         "tensordict>=0.15",
         "transformers>=4.46",
-        "peft>=0.17",
+        "peft>=0.22",  # block-diagonal LoRA on GPT-2's Conv1D c_attn (0.19-0.21 fail: Conv1D has no out_features)
         "safetensors",
         "gguf",
         "gymnasium[mujoco]>=1.0",
@@ -24,12 +24,13 @@ setup(
         "imageio",  # gymnasium MuJoCo v5 envs import it at make()
         "minari>=0.5",
         "h5py",  # minari writes HDF5 datasets with it
+        "pyyaml",  # saved run configs (config.yaml)
         "tqdm",
         "matplotlib",
         "numpy",
     ],
     extras_require={
-        "dev": ["pytest", "pytest-timeout"],
+        "dev": ["pytest", "pytest-timeout", "tensorboard"],
         # WikiText-103 for the paper preset, through Hugging Face datasets.
         "wikitext": ["datasets"],
     },
