@@ -247,6 +247,9 @@ def test_sac_behaviour_training_resumes_and_writes_card(tmp_path):
     assert card["env_id"] == "Hopper-v5" and card["seed"] == 0 and "torchrl" in card["versions"]
     assert {"eval", "eval_independent", "eval_deterministic", "eval_history"} <= set(card)
     load_policy("hopper", tmp_path / "out" / "hopper-medium.safetensors")
+    # every evaluation's scalars also went to the torchrl CSV logger, under <workdir>/logs
+    evals = next((tmp_path / "work" / "logs").rglob("return_mean.csv")).read_text().splitlines()
+    assert [int(float(r.split(",")[0])) for r in evals] == [e["frames"] for e in card["eval_history"]]
 
 
 def test_sac_corrupt_checkpoint_clear_error_nothing_deleted(tmp_path):

@@ -11,7 +11,7 @@ the examples' ``--help`` needs) does not pay for torch, transformers and peft.
 
 from __future__ import annotations
 
-import importlib
+from ._utils.lazy import lazy_exports
 
 __version__ = "0.1.0"
 
@@ -34,13 +34,4 @@ _EXPORTS = {
 __all__ = list(_EXPORTS)
 
 
-def __getattr__(name: str):
-    if name in _EXPORTS:
-        value = getattr(importlib.import_module(f".{_EXPORTS[name]}", __name__), name)
-        globals()[name] = value
-        return value
-    raise AttributeError(f"module 'torchrl_lamo' has no attribute {name!r}")
-
-
-def __dir__():
-    return sorted(list(globals()) + __all__)
+__getattr__, __dir__ = lazy_exports(__name__, globals(), _EXPORTS)

@@ -10,7 +10,7 @@ from typing import Any
 
 __all__ = ["versions", "hardware", "resolve_device", "num_threads", "cuda_present"]
 
-_PACKAGES = ("torch", "torchrl", "tensordict", "transformers", "peft", "gymnasium", "mujoco", "minari",
+_PACKAGES = ("torch", "torchrl", "tensordict", "transformers", "peft", "gymnasium", "mujoco", "minari", "numpy",
              "torchrl_lamo")
 
 

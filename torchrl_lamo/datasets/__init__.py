@@ -18,6 +18,7 @@ Public names:
 
 Command line: ``python -m torchrl_lamo.datasets {generate,train-policy,info} ...``.
 """
+from .._utils.lazy import lazy_exports
 from .buffer import LaMoReplayBuffer, SegmentSampler, subsample_episodes
 from .corpus import LanguageCorpus, smollm2_tokenizer
 from .errors import DatasetCorruptError, DatasetNotFoundError, InvalidDataError, UnknownDatasetError
@@ -35,19 +36,7 @@ _LAZY = {  # the SAC behaviour module (torchrl objectives/collectors) loads on f
 }
 
 
-def __getattr__(name: str):
-    if name in _LAZY:
-        import importlib
-
-        value = getattr(importlib.import_module(f".{_LAZY[name]}", __name__), name)
-        globals()[name] = value
-        return value
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-def __dir__():
-    return sorted(set(globals()) | set(_LAZY))
-
+__getattr__, __dir__ = lazy_exports(__name__, globals(), _LAZY)
 
 __all__ = [
     "BatchedPolicy",

@@ -36,6 +36,8 @@ def main(argv=None) -> int:
     t.add_argument("--eval-every", type=int, default=2500)
     t.add_argument("--eval-episodes", type=int, default=20)
     t.add_argument("--threads", type=int, default=1)
+    t.add_argument("--logger", default="csv", choices=["none", "csv", "tensorboard", "wandb", "mlflow"],
+                   help="torchrl logger for the SAC scalars, under <workdir>/logs (log.csv is written too)")
     t.add_argument("--export-closest", action="store_true",
                    help="fallback: export the evaluated snapshot closest to the band instead of training")
 
@@ -67,7 +69,7 @@ def main(argv=None) -> int:
                                               eval_episodes=args.eval_episodes, seed=args.seed)
                 print(json.dumps({k: v for k, v in res.items() if k != "eval_history"}, indent=2, default=str))
                 return 0
-            res = train_policy(args.task, steps=args.steps, seed=args.seed, workdir=args.workdir,
+            res = train_policy(args.task, steps=args.steps, seed=args.seed, workdir=args.workdir, logger=args.logger,
                                out_dir=args.out_dir, eval_every=args.eval_every,
                                eval_episodes=args.eval_episodes, num_threads=args.threads)
             print(json.dumps({k: v for k, v in (res or {}).items() if k != "eval_history"}, indent=2, default=str))

@@ -41,6 +41,7 @@ import torch
 from torch import nn
 
 from .._utils.io import atomic_safetensors, atomic_torch_save, atomic_write_json
+from .._utils.runtime import versions
 from .._utils.rng import rng_state, set_rng_state
 from .._utils.runtime import num_threads as _num_threads
 from .._utils.seeds import behaviour_seed
@@ -239,23 +240,6 @@ def _build(task: Task, seed: int):
     return env, net, actor, loss, obs_dim, act_dim
 
 
-def _versions() -> dict:
-    import gymnasium
-    import mujoco
-    import tensordict
-    import torchrl
-
-    return {
-        "python": platform.python_version(),
-        "torch": str(torch.__version__),
-        "torchrl": torchrl.__version__,
-        "tensordict": tensordict.__version__,
-        "gymnasium": gymnasium.__version__,
-        "mujoco": mujoco.__version__,
-        "numpy": np.__version__,
-    }
-
-
 _CKPT_KEYS = ("loss", "opt_actor", "opt_q", "opt_alpha", "rng", "state")
 
 
@@ -288,6 +272,7 @@ def train_policy(
     num_threads: int = 1,
     eval_every_near: int = 500,
     near_fraction: float = 0.8,
+    logger: str = "csv",
     confirm_episodes: int = 50,
 ) -> dict:
     """Train (or resume training) a SAC behaviour policy until an evaluation lands
@@ -305,11 +290,11 @@ def train_policy(
     with _num_threads(num_threads):
         return _train_policy(task, steps, seed, workdir, out_dir, eval_every, eval_episodes, save_every,
                              init_random_frames, frames_per_batch, batch_size, lr, band, eval_every_near,
-                             near_fraction, confirm_episodes)
+                             near_fraction, confirm_episodes, logger)
 
 
 def _train_policy(task, steps, seed, workdir, out_dir, eval_every, eval_episodes, save_every, init_random_frames,
-                  frames_per_batch, batch_size, lr, band, eval_every_near, near_fraction, confirm_episodes):
+                  frames_per_batch, batch_size, lr, band, eval_every_near, near_fraction, confirm_episodes, logger):
     from tqdm.auto import tqdm
     from torchrl.collectors import Collector
     from torchrl.data import LazyTensorStorage, ReplayBuffer
@@ -390,6 +375,10 @@ def _train_policy(task, steps, seed, workdir, out_dir, eval_every, eval_episodes
         init_random_frames=max(0, init_random_frames - state["frames"]),
         auto_register_policy_transforms=False,
     )
+    from .._utils.loggers import make_logger
+
+    # Every scalar also goes to a torchrl logger (curves); log.csv stays the card's compact log.
+    tlogger = make_logger(logger, workdir, f"sac-{task.name}-seed{seed}")
     new_log = not log_path.exists()
     logf = open(log_path, "a", newline="")
     logw = csv.writer(logf)
@@ -441,6 +430,10 @@ def _train_policy(task, steps, seed, workdir, out_dir, eval_every, eval_episodes
                 logw.writerow([state["frames"], state["updates"], round(state["wall_s"], 1), ev["mean"], ev["std"],
                                metrics.get("alpha"), metrics.get("loss_q"), metrics.get("loss_actor")])
                 logf.flush()
+                if tlogger is not None:
+                    for k, v in {"eval/return_mean": ev["mean"], "eval/return_std": ev["std"],
+                                 "train/updates": state["updates"], **{f"train/{m}": x for m, x in metrics.items()}}.items():
+                        tlogger.log_scalar(k, float(v), step=state["frames"])
                 tqdm.write(f"[train-policy] {task.name} frames={state['frames']} eval {ev['mean']:.1f} ± {ev['std']:.1f}")
                 confirmed = False
                 if band[0] <= ev["mean"] <= band[1]:
@@ -576,7 +569,7 @@ def _finish(task, net, state, ev, seed, out_dir, rets, band, eval_seed=None, not
         },
         "eval_deterministic": {"return_mean": float(det.mean()), "return_std": float(det.std())},
         "eval_history": state["evals"],
-        "versions": _versions(),
+        "versions": versions(),
     }
     atomic_write_json(card, info)
     tqdm.write(f"[train-policy] {task.name}: {note} {tuple(band)} -> wrote {st} and {card}")

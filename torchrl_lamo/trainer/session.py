@@ -18,7 +18,7 @@ from ..envs.tasks import get_task
 from ..evaluation import Evaluator, parse_targets
 from .config import BaseConfig, config_to_yaml
 from .data import load_offline_data
-from .logging import make_logger
+from .._utils.loggers import make_logger
 from .loop import OfflineTrainer
 from .run_dir import RunDir
 
