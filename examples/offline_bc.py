@@ -40,8 +40,8 @@ class Config(BaseConfig):
 PRESETS = {
     "paper": dict(steps=100_000, eval_every=2500, eval_episodes=20, targets="paper"),
     # Same data and evaluation budget as offline_lamo.py --preset cpu.
-    "cpu": dict(steps=400, eval_every=200, eval_episodes=5, targets="paper-min", generate_transitions=50_000),
-    "smoke": dict(hidden=32, batch_size=16, steps=6, eval_every=3, eval_episodes=2, targets="paper-min",
+    "cpu": dict(precision="fp32", steps=400, eval_every=200, eval_episodes=5, targets="paper-min", generate_transitions=50_000),
+    "smoke": dict(precision="fp32", hidden=32, batch_size=16, steps=6, eval_every=3, eval_episodes=2, targets="paper-min",
                   eval_max_steps=30, log_every=1),
 }
 

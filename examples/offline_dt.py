@@ -45,9 +45,9 @@ class Config(BaseConfig):
 PRESETS = {
     "paper": dict(steps=100_000, eval_every=2500, eval_episodes=20, targets="paper", batch_size=64, context_len=20),
     # Same data, budget and evaluation as offline_lamo.py --preset cpu.
-    "cpu": dict(steps=400, warmup_steps=50, lr=3e-4, batch_size=16, context_len=10, eval_every=200, eval_episodes=5,
+    "cpu": dict(precision="fp32", steps=400, warmup_steps=50, lr=3e-4, batch_size=16, context_len=10, eval_every=200, eval_episodes=5,
                 targets="paper-ends", generate_transitions=50_000),
-    "smoke": dict(n_embd=32, n_layer=1, n_head=1, n_inner=64, context_len=5, batch_size=8, steps=6, warmup_steps=2,
+    "smoke": dict(precision="fp32", n_embd=32, n_layer=1, n_head=1, n_inner=64, context_len=5, batch_size=8, steps=6, warmup_steps=2,
                   eval_every=3, eval_episodes=2, targets="paper-ends", eval_max_steps=30, log_every=1),
 }
 

@@ -78,13 +78,14 @@ PRESETS = {
     # < 10 min on 2 CPU cores, dataset generation included: the offline SmolLM2-135M (first 2 of its
     # 30 blocks, LoRA), short contexts and batches, a larger learning rate for the short budget, and
     # no language term (lambda = 0 is one of the paper's settings; on this CPU the term costs more
-    # than the RL step, see docs/training.md). A 50K-transition hopper-medium
+    # than the RL step, see docs/training.md). fp32 keeps the README's measured figures; --precision auto
+    # takes bf16 on CPUs with AMX (~1.7x per step, benchmarks/README.md). A 50K-transition hopper-medium
     # (its own Minari id, torchrl_lamo/hopper/medium-50k-seed0-v0) is generated if none is found.
-    "cpu": dict(backbone="smollm2-135m", pretrained=True, n_layers=2, finetune="lora", context_len=10, batch_size=16,
+    "cpu": dict(precision="fp32", backbone="smollm2-135m", pretrained=True, n_layers=2, finetune="lora", context_len=10, batch_size=16,
                 lr=3e-4, steps=400, warmup_steps=50, eval_every=200, eval_episodes=5, targets="paper-ends",
                 lm_weight=0.0, generate_transitions=50_000, log_every=10),
     # Seconds: a tiny random GPT-2, a few steps, short episodes (tests).
-    "smoke": dict(backbone="gpt2-tiny", pretrained=False, finetune="lora", context_len=5, batch_size=8, steps=6,
+    "smoke": dict(precision="fp32", backbone="gpt2-tiny", pretrained=False, finetune="lora", context_len=5, batch_size=8, steps=6,
                   warmup_steps=2, eval_every=3, eval_episodes=2, targets="paper-ends", eval_max_steps=30,
                   lm_weight=0.0, log_every=1),
 }

@@ -16,7 +16,7 @@ Training stops as soon as an evaluation (20 episodes of the *stochastic* policy,
 the one that generates the data) has a mean return inside the task's medium band
 (:attr:`torchrl_lamo.envs.Task.medium_band`). It is resumable: a checkpoint
 (networks, optimisers, temperature, replay buffer, RNG states, log) is written
-atomically every ``--save-every`` frames and when the process gets SIGTERM/SIGINT,
+atomically every ``save_every`` frames (argument of ``train_policy``) and when the process gets SIGTERM/SIGINT,
 so ``timeout 550 python -m torchrl_lamo.datasets train-policy hopper`` can be
 repeated until it reports success. The result is the actor only, as safetensors,
 plus a JSON card, under ``torchrl_lamo/datasets/policies/<task>-medium.*``.

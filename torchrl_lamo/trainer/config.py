@@ -74,8 +74,9 @@ class BaseConfig:
     eval_max_steps: int = field(default=1000, metadata={"help": "maximum episode length in evaluation"})
     # run
     device: str = field(default="auto", metadata={"help": "auto, cpu, cuda or cuda:N"})
-    precision: Literal["auto", "fp32", "bf16"] = field(default="fp32", metadata={
-        "help": "autocast dtype of the forward passes: bf16 (CUDA, or CPUs with AMX/AVX512-BF16), fp32, or auto"})
+    precision: Literal["auto", "fp32", "bf16"] = field(default="auto", metadata={
+        "help": "autocast dtype of the forward passes; auto: bf16 on CUDA and on CPUs with AMX/AVX512-BF16, else "
+                "fp32 (weights, optimiser and losses stay fp32)"})
     threads: int | None = field(default=None, metadata={"help": "torch CPU threads"})
     out: str | None = field(default=None, metadata={"help": "output folder (default runs/<algorithm>-<env>-r<ratio>-s<seed>)"})
     resume: str | None = field(default=None, metadata={"help": "continue the stopped run in this folder"})

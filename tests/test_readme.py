@@ -1,0 +1,34 @@
+"""The README's library example runs as written, on the dataset `make quickstart` makes."""
+
+import re
+from pathlib import Path
+
+import pytest
+
+README = Path(__file__).resolve().parents[1] / "README.md"
+
+
+def _five_lines() -> str:
+    text = README.read_text()
+    section = text[text.index("## Five lines"):]
+    return re.search(r"```python\n(.*?)```", section, re.S).group(1)
+
+
+def test_readme_example_runs_after_quickstart(session_root):
+    code = _five_lines()
+    ids = re.findall(r'LaMoReplayBuffer\("([^"]+)"', code)
+    assert ids == ["torchrl_lamo/hopper/medium-50k-seed0-v0"]
+    from torchrl_lamo.datasets import generate_dataset, minari_root
+    from torchrl_lamo.datasets.resolve import generated_dataset_id
+    from torchrl_lamo.envs import get_task
+
+    # What `make quickstart` generates (the cpu preset's 50K-transition hopper-medium).
+    assert generated_dataset_id(get_task("hopper"), 50_000, 0) == ids[0]
+    if not (minari_root() / ids[0]).exists():
+        generate_dataset("hopper-medium", transitions=50_000, seed=0, dataset_id=ids[0], progress=False)
+    namespace: dict = {}
+    exec(compile(code, str(README), "exec"), namespace)
+    losses = namespace["losses"]
+    assert float(losses["loss_action"]) > 0
+    lora = [p for n, p in namespace["actor"].named_parameters() if "lora_B" in n]
+    assert lora and any(p.detach().abs().sum() > 0 for p in lora)  # B moved from zero: the step happened
