@@ -245,3 +245,15 @@ def test_update_is_required_in_each_step(tmp_path):
     with pytest.raises(RuntimeError, match="update"):
         for _ in trainer.steps():
             pass
+
+
+def test_bf16_precision_trains_and_is_recorded(data_root, lamo, tmp_path):
+    from torchrl_lamo._utils.precision import resolve_precision
+
+    try:
+        resolve_precision("bf16", torch.device("cpu"))
+    except ValueError:
+        pytest.skip("this CPU has no native bf16")
+    res = lamo.main(SMOKE + ["--out", str(tmp_path / "bf16"), "--precision", "bf16"])
+    assert res["finished"] and res["train"]["autocast_dtype"] == "bfloat16"
+    assert all(isinstance(r["loss_action"], float) and r["loss_action"] > 0 for r in res["train_log"])

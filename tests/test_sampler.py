@@ -129,16 +129,17 @@ def test_reproducible_and_resumable(tiny_rb):
     assert not (d.sample()["timestep"] == a.sample()["timestep"]).all()
 
 
-def test_speed_1m_steps():
-    torch.set_num_threads(1)
+def test_1m_steps_segments_stay_inside_their_episode():
+    """At D4RL scale (1M steps) every sampled segment is a window of one episode: timesteps
+    consecutive where valid, padding only on the left. (Speed: benchmarks/sampler_speed.py.)"""
     rb = LaMoReplayBuffer(synthetic_loader_td([1000] * 1000, obs_dim=11, act_dim=3), ratio=1.0, seed=0,
                           context_len=20, batch_size=64)
     assert rb.num_transitions == 1_000_000
     for _ in range(5):
-        rb.sample()
-    times = []
-    for _ in range(50):
-        t0 = time.perf_counter()
-        rb.sample()
-        times.append(time.perf_counter() - t0)
-    assert np.median(times) < 5e-3, f"median {np.median(times) * 1e3:.2f} ms per 64x20 batch"
+        b = rb.sample()
+        t, m = b["timestep"], b["mask"].bool()
+        assert (t[m] >= 0).all() and (t[m] < 1000).all()
+        # valid steps are consecutive, and a valid step is never followed by padding
+        both = m[:, 1:] & m[:, :-1]
+        assert ((t[:, 1:] - t[:, :-1])[both] == 1).all()
+        assert not (m[:, :-1] & ~m[:, 1:]).any()

@@ -42,6 +42,7 @@ class OfflineSession:
         except (ValueError, RuntimeError) as err:
             raise UsageError(str(err).splitlines()[0]) from None
         self.autocast_dtype = _resolve_precision(cfg.precision, self.device)
+        self._threads_before = torch.get_num_threads()  # restored by report(): main() may run in-process
         if cfg.threads:
             torch.set_num_threads(cfg.threads)
         self.task = get_task(cfg.env)
@@ -107,6 +108,7 @@ class OfflineSession:
         if ev is not None:
             ev.close()
         self.run.close()
+        torch.set_num_threads(self._threads_before)
         if results["finished"]:
             d = results["score_detail"]
             print(f"score {results['score']:.1f} (best target {d['best_target']:g}; per target "
