@@ -1,5 +1,4 @@
 """Segment sampler: interface, padding/mask, length weighting, RTG, reproducibility, speed."""
-import time
 
 import numpy as np
 import pytest

@@ -8,6 +8,7 @@ step ``t``, so it sees R_0..R_t, s_0..s_t and a_0..a_{t-1} only.
 from __future__ import annotations
 
 import contextlib
+import math
 from dataclasses import asdict, dataclass, field
 
 import torch
@@ -17,35 +18,16 @@ from tensordict.utils import NestedKey
 from torch import nn
 
 from .backbones import BackboneConfig, LanguageBackbone, load_backbone
+from .tokens import (
+    STATE_ENCODERS,
+    MLPActionHead,
+    ResidualMLPEmbedding,
+    make_action_embedding,
+    make_action_head,
+    make_state_encoder,
+)
 
 __all__ = ["LaMoConfig", "LaMoActor", "ResidualMLPEmbedding", "MLPActionHead"]
-
-
-class ResidualMLPEmbedding(nn.Module):
-    """LaMo's MLP embedding: ``y = fc2(GELU(fc1 x)) + fc1 x`` (both of width ``hidden``)."""
-
-    def __init__(self, in_features: int, hidden: int):
-        super().__init__()
-        self.fc1 = nn.Linear(in_features, hidden)
-        self.fc2 = nn.Linear(hidden, hidden)
-        self.act = nn.GELU()
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        h = self.fc1(x)
-        return self.fc2(self.act(h)) + h
-
-
-class MLPActionHead(nn.Module):
-    """LaMo's action head: ``fc2(GELU(fc1 h))``, no output squashing."""
-
-    def __init__(self, hidden: int, act_dim: int):
-        super().__init__()
-        self.fc1 = nn.Linear(hidden, hidden)
-        self.fc2 = nn.Linear(hidden, act_dim)
-        self.act = nn.GELU()
-
-    def forward(self, h: torch.Tensor) -> torch.Tensor:
-        return self.fc2(self.act(self.fc1(h)))
 
 
 @dataclass
@@ -53,7 +35,8 @@ class LaMoConfig:
     """Everything that defines a :class:`LaMoActor` (defaults follow the paper).
 
     Attributes:
-        obs_dim, act_dim: observation and action sizes.
+        obs_dim, act_dim: observation size (its product for images) and action size (the
+            number of actions for ``action_space="discrete"``).
         backbone: backbone name (see :class:`~torchrl_lamo.backbones.BackboneConfig`).
         pretrained: load pre-trained LM weights (``False``: random init, the ablation).
         n_layers: keep only the first ``n_layers`` LM blocks (``None``: all).
@@ -62,6 +45,11 @@ class LaMoConfig:
         mlp_embedding: residual-MLP token embeddings and MLP head (paper); ``False``
             gives the linear embeddings and linear + tanh head of the original DT.
         max_ep_len: size of the timestep embedding table.
+        obs_shape: shape of one observation (default ``(obs_dim,)``; ``(C, H, W)`` for frames).
+        state_encoder: ``"auto"`` (``"mlp"`` with ``mlp_embedding``, else ``"linear"``),
+            ``"mlp"``, ``"linear"`` or ``"cnn"`` (stacked frames); see :mod:`.tokens`.
+        action_space: ``"continuous"`` (an action vector, MSE loss) or ``"discrete"``
+            (an action index, logits head, cross-entropy loss).
         seed: seed for every random initialisation in the actor.
     """
 
@@ -78,11 +66,25 @@ class LaMoConfig:
     max_ep_len: int = 1000
     seed: int | None = None
     lora_target_modules: tuple[str, ...] | None = field(default=None)
+    obs_shape: tuple[int, ...] | None = None
+    state_encoder: str = "auto"
+    action_space: str = "continuous"
 
     def __post_init__(self):
+        if self.obs_shape is None:
+            self.obs_shape = (self.obs_dim,)
+        self.obs_shape = tuple(int(d) for d in self.obs_shape)
+        if math.prod(self.obs_shape) != self.obs_dim:
+            raise ValueError(f"LaMoConfig.obs_shape {self.obs_shape} does not hold obs_dim={self.obs_dim} values.")
+        if self.state_encoder == "auto":
+            self.state_encoder = "mlp" if self.mlp_embedding else "linear"
+        if self.state_encoder not in STATE_ENCODERS:
+            raise ValueError(f"Unknown state_encoder {self.state_encoder!r}; choose one of {STATE_ENCODERS}.")
+        if self.action_space not in ("continuous", "discrete"):
+            raise ValueError(f"Unknown action_space {self.action_space!r}; choose 'continuous' or 'discrete'.")
         for name in ("obs_dim", "act_dim", "max_ep_len"):
             value = getattr(self, name)
-            if not isinstance(value, int) or value < 1:
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
                 raise ValueError(f"LaMoConfig.{name} must be a positive integer, got {value!r}.")
         if self.finetune not in ("lora", "full", "frozen"):
             raise ValueError(f"Unknown finetune mode {self.finetune!r}; choose one of 'lora', 'full', 'frozen'.")
@@ -110,6 +112,13 @@ class LaMoActor(TensorDictModuleBase):
     Args:
         config: a :class:`LaMoConfig`.
         backbone: an already-loaded :class:`LanguageBackbone` (otherwise loaded from ``config``).
+        state_encoder, action_embedding, action_head: modules that replace the ones the
+            config would build (``[N, *obs_shape] -> [N, hidden]``, actions -> ``[..., hidden]``,
+            ``[..., hidden] -> [..., act_dim]``); see :mod:`torchrl_lamo.modules.tokens`.
+
+    With ``action_space="discrete"`` the ``action`` input holds action indices ``[*B, K]``
+    (or ``[*B, K, 1]``, or one-hot ``[*B, K, act_dim]``) and ``action_pred`` holds logits
+    ``[*B, K, act_dim]``.
     """
 
     default_keys = dict(
@@ -121,7 +130,9 @@ class LaMoActor(TensorDictModuleBase):
         action_pred="action_pred",
     )
 
-    def __init__(self, config: LaMoConfig, backbone: LanguageBackbone | None = None, **keys: NestedKey):
+    def __init__(self, config: LaMoConfig, backbone: LanguageBackbone | None = None, *,
+                 state_encoder: nn.Module | None = None, action_embedding: nn.Module | None = None,
+                 action_head: nn.Module | None = None, **keys: NestedKey):
         super().__init__()
         self.config = config
         if backbone is None:
@@ -144,16 +155,13 @@ class LaMoActor(TensorDictModuleBase):
         with gen_ctx:
             if config.seed is not None:
                 torch.manual_seed(config.seed + 1)
-            if config.mlp_embedding:
-                self.embed_return = ResidualMLPEmbedding(1, hidden)
-                self.embed_state = ResidualMLPEmbedding(config.obs_dim, hidden)
-                self.embed_action = ResidualMLPEmbedding(config.act_dim, hidden)
-                self.action_head = MLPActionHead(hidden, config.act_dim)
-            else:
-                self.embed_return = nn.Linear(1, hidden)
-                self.embed_state = nn.Linear(config.obs_dim, hidden)
-                self.embed_action = nn.Linear(config.act_dim, hidden)
-                self.action_head = nn.Sequential(nn.Linear(hidden, config.act_dim), nn.Tanh())
+            # Built in this order whatever the choices, so a seed gives the same weights as before.
+            mlp = config.mlp_embedding
+            self.embed_return = ResidualMLPEmbedding(1, hidden) if mlp else nn.Linear(1, hidden)
+            self.embed_state = state_encoder or make_state_encoder(config.state_encoder, config.obs_shape, hidden)
+            self.embed_action = action_embedding or make_action_embedding(config.action_space, config.act_dim,
+                                                                          hidden, mlp)
+            self.action_head = action_head or make_action_head(config.action_space, config.act_dim, hidden, mlp)
             self.embed_ln = nn.LayerNorm(hidden)
             # Replaces the LM's own position table; nn.Embedding's default N(0, 1) init.
             self.embed_timestep = nn.Embedding(config.max_ep_len, hidden)
@@ -192,24 +200,33 @@ class LaMoActor(TensorDictModuleBase):
     ) -> torch.Tensor:
         """Tensor-level forward; shapes as in the class docstring."""
         cfg = self.config
-        if observation.shape[-1] != cfg.obs_dim:
-            raise ValueError(f"observation has last dim {observation.shape[-1]}, the actor expects obs_dim={cfg.obs_dim}.")
-        if action.shape[-1] != cfg.act_dim:
+        n_obs = len(cfg.obs_shape)
+        if tuple(observation.shape[-n_obs:]) != cfg.obs_shape or observation.dim() < n_obs + 1:
+            raise ValueError(f"observation has shape {tuple(observation.shape)}; the actor expects [*B, K, "
+                             f"{', '.join(map(str, cfg.obs_shape))}] (obs_dim={cfg.obs_dim}, obs_shape={cfg.obs_shape}).")
+        discrete = cfg.action_space == "discrete"
+        if not discrete and action.shape[-1] != cfg.act_dim:
             raise ValueError(f"action has last dim {action.shape[-1]}, the actor expects act_dim={cfg.act_dim}.")
-        if return_to_go.shape[-1] != 1 or return_to_go.dim() != observation.dim():
+        if return_to_go.shape[-1] != 1 or return_to_go.dim() != observation.dim() - n_obs + 1:
             raise ValueError(f"return_to_go must be [*B, K, 1], got {tuple(return_to_go.shape)}.")
-        lead = observation.shape[:-2]
-        K = observation.shape[-2]
-        obs = observation.reshape(-1, K, cfg.obs_dim)
+        lead = observation.shape[:-(n_obs + 1)]
+        K = observation.shape[-(n_obs + 1)]
+        obs = observation.reshape(-1, K, *cfg.obs_shape)
         B = obs.shape[0]
-        act = action.reshape(B, K, cfg.act_dim).to(obs.dtype)
-        rtg = return_to_go.reshape(B, K, 1).to(obs.dtype)
+        if discrete and cfg.act_dim > 1 and action.dim() == observation.dim() - n_obs + 1 \
+                and action.shape[-1] == cfg.act_dim:
+            action = action.argmax(-1)  # one-hot actions (TorchRL's OneHot spec) -> indices
+        act = action.reshape(B, K) if discrete else action.reshape(B, K, cfg.act_dim).to(obs.dtype)
+        rtg_dtype = obs.dtype if obs.is_floating_point() else torch.float32
+        rtg = return_to_go.reshape(B, K, 1).to(rtg_dtype)
         t = timestep.reshape(B, K).long().clamp(0, cfg.max_ep_len - 1)
         if mask is None:
             mask = torch.ones(B, K, dtype=torch.bool, device=obs.device)
         mask = mask.reshape(B, K).bool()
 
-        tokens = torch.stack([self.embed_return(rtg), self.embed_state(obs), self.embed_action(act)], dim=2)
+        state = self.embed_state(obs.flatten(0, 1) if n_obs > 1 else obs)  # encoders see [N, *obs_shape]
+        state = state.reshape(B, K, -1)
+        tokens = torch.stack([self.embed_return(rtg), state, self.embed_action(act)], dim=2)
         hidden = tokens.shape[-1]
         tokens = self.embed_ln(tokens.reshape(B, 3 * K, hidden))
         # The timestep embedding is added after the LayerNorm, as in LaMo's code.

@@ -73,6 +73,8 @@ class LaMoInferenceWrapper(TensorDictModuleBase):
         obs_dim: int | None = None,
         act_dim: int | None = None,
         action_pred_key: NestedKey = "action_pred",
+        discrete: bool | None = None,
+        one_hot: bool = True,
     ):
         super().__init__()
         if context_len < 1:
@@ -82,8 +84,13 @@ class LaMoInferenceWrapper(TensorDictModuleBase):
         self.actor = actor
         cfg = getattr(actor, "config", None)
         self.obs_dim = int(obs_dim if obs_dim is not None else cfg.obs_dim)
+        # Frames keep their shape in the context ([K, C, H, W]); vectors are [K, obs_dim].
+        shape = getattr(cfg, "obs_shape", None) if obs_dim is None else None
+        self.obs_shape = tuple(shape) if shape else (self.obs_dim,)
         self.act_dim = int(act_dim if act_dim is not None else cfg.act_dim)
         self.action_pred_key = action_pred_key
+        self.discrete = bool(discrete if discrete is not None else getattr(cfg, "action_space", "") == "discrete")
+        self.one_hot = bool(one_hot)
         self.context_len = int(context_len)
         self.return_scale = float(return_scale)
         self.set_target_return(target_return)
@@ -111,8 +118,9 @@ class LaMoInferenceWrapper(TensorDictModuleBase):
         return Composite(
             {
                 self.context_key: Composite(
-                    observation=Unbounded(shape=(K, self.obs_dim), dtype=torch.float32),
-                    action=Unbounded(shape=(K, self.act_dim), dtype=torch.float32),
+                    observation=Unbounded(shape=(K, *self.obs_shape), dtype=torch.float32),
+                    action=Unbounded(shape=(K,), dtype=torch.int64) if self.discrete
+                    else Unbounded(shape=(K, self.act_dim), dtype=torch.float32),
                     return_to_go=Unbounded(shape=(K, 1), dtype=torch.float32),
                     timestep=Unbounded(shape=(K,), dtype=torch.int64),
                     mask=Unbounded(shape=(K,), dtype=torch.bool),
@@ -160,24 +168,33 @@ class LaMoInferenceWrapper(TensorDictModuleBase):
         ctx = tensordict.get(self.context_key)
         obs = tensordict.get(self.observation_key)
         device = obs.device
-        steps = tensordict.get(self.step_count_key).reshape(obs.shape[:-1]).long()
-        ep_reward = tensordict.get(self.episode_reward_key).reshape(*obs.shape[:-1], 1)
+        batch_shape = ctx.batch_size
+        steps = tensordict.get(self.step_count_key).reshape(batch_shape).long()
+        ep_reward = tensordict.get(self.episode_reward_key).reshape(*batch_shape, 1)
         target = self.target_return.to(device)
         rtg = (target - ep_reward) / self.return_scale
 
         nb = len(ctx.batch_size)
         new_ctx = TensorDict(
-            observation=_push(ctx.get("observation"), obs.to(torch.float32), nb),
-            action=_push(ctx.get("action"), torch.zeros(*obs.shape[:-1], self.act_dim, device=device), nb),
+            observation=_push(ctx.get("observation"), obs, nb),
+            action=_push(ctx.get("action"), torch.zeros((*batch_shape, *(() if self.discrete else (self.act_dim,))),
+                                                        device=device), nb),
             return_to_go=_push(ctx.get("return_to_go"), rtg.to(torch.float32), nb),
             timestep=_push(ctx.get("timestep"), steps, nb),
-            mask=_push(ctx.get("mask"), torch.ones(obs.shape[:-1], dtype=torch.bool, device=device), nb),
+            mask=_push(ctx.get("mask"), torch.ones(batch_shape, dtype=torch.bool, device=device), nb),
             batch_size=ctx.batch_size,
         )
         # The actor reads a copy: it must not write its prediction into the carried context.
         with set_exploration_type(ExplorationType.DETERMINISTIC):
             pred = self.actor(new_ctx.clone(False)).get(self.action_pred_key)
         action = pred[..., -1, :].to(torch.float32)
+        if self.discrete:
+            index = action.argmax(-1)
+            new_ctx.get("action")[..., -1] = index
+            action = torch.nn.functional.one_hot(index, self.act_dim).to(torch.float32) if self.one_hot else index
+            tensordict.set(self.action_key, action)
+            tensordict.set(("next", self.context_key), new_ctx)
+            return tensordict
         if self.action_low is not None or self.action_high is not None:
             low = None if self.action_low is None else self.action_low.to(device)
             high = None if self.action_high is None else self.action_high.to(device)

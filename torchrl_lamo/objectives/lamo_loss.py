@@ -20,7 +20,9 @@ class LaMoLoss(LossModule):
     """LaMo's objective as a TorchRL :class:`~torchrl.objectives.LossModule`.
 
     ``loss_action`` is the MSE between the actor's predicted and the dataset's
-    actions over valid (unpadded) steps. ``loss_language`` is ``lm_weight`` times the
+    actions over valid (unpadded) steps; for a discrete actor (``action_space="discrete"``)
+    it is the cross-entropy of the predicted logits against the dataset's action indices
+    over valid steps. ``loss_language`` is ``lm_weight`` times the
     next-token cross-entropy of a token batch sent through the *same* adapted LM
     blocks with the LM's own (frozen) token embedding and head. The total loss is the
     sum of the ``loss_*`` entries; ``language_ce`` (unweighted, detached) is logged
@@ -113,14 +115,17 @@ class LaMoLoss(LossModule):
         td = self.actor_network(tensordict.copy())
         # The loss is fp32 even under bf16 autocast (CPU autocast leaves a hand-written MSE in bf16).
         pred = td.get(self.tensor_keys.action_pred).float()
-        target = tensordict.get(self.tensor_keys.action_target).float()
+        target = tensordict.get(self.tensor_keys.action_target)
         mask = tensordict.get(self.tensor_keys.mask, None)
         if mask is None:
             mask = torch.ones(pred.shape[:-1], dtype=torch.bool, device=pred.device)
         mask = mask.to(pred.device).bool()
-        err = (pred - target).pow(2).sum(-1)
-        n_valid = mask.sum().clamp_min(1) * pred.shape[-1]
-        loss_action = torch.where(mask, err, torch.zeros_like(err)).sum() / n_valid
+        if self.actor_network.config.action_space == "discrete":
+            loss_action = _masked_cross_entropy(pred, target, mask)
+        else:
+            err = (pred - target.float()).pow(2).sum(-1)
+            n_valid = mask.sum().clamp_min(1) * pred.shape[-1]
+            loss_action = torch.where(mask, err, torch.zeros_like(err)).sum() / n_valid
         out = TensorDict(loss_action=loss_action, batch_size=[])
 
         if self.lm_weight > 0:
@@ -149,3 +154,15 @@ class LaMoLoss(LossModule):
             return next(self._language_iter)
         except StopIteration as err:
             raise RuntimeError("The language batch iterator is exhausted; give LaMoLoss an endless iterator.") from err
+
+
+def _masked_cross_entropy(logits: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Mean CE over valid steps; ``target`` holds indices ``[*B, K]`` / ``[*B, K, 1]`` or one-hot ``[*B, K, A]``."""
+    if target.shape == logits.shape and target.shape[-1] > 1:
+        target = target.argmax(-1)
+    elif target.dim() == logits.dim():
+        target = target.squeeze(-1)
+    target = target.long()
+    ce = torch.nn.functional.cross_entropy(logits.flatten(0, -2), target.flatten().clamp_min(0), reduction="none")
+    ce = ce.reshape(mask.shape)
+    return torch.where(mask, ce, torch.zeros_like(ce)).sum() / mask.sum().clamp_min(1)
