@@ -158,3 +158,18 @@ def test_bad_evaluator_input():
         Evaluator("pendulum", targets=[1.0])
     with pytest.raises(ValueError, match="episodes"):
         Evaluator("hopper", targets=[1800], episodes=0)
+
+
+def test_worker_processes_give_identical_results(actor):
+    """ParallelEnv workers (2 processes, each a SerialEnv chunk) reproduce the in-process run."""
+    kw = dict(targets=[3600, 1800], episodes=2, context_len=4, obs_loc=torch.zeros(11), obs_scale=torch.ones(11),
+              max_episode_steps=15, seed=5)
+    serial = Evaluator("hopper", **kw)
+    ref = [serial.evaluate(actor, round_index=r) for r in (0, 1)]
+    serial.close()
+    par = Evaluator("hopper", workers=3, **kw)
+    assert par.workers == 2  # lowered to a divisor of the 4 envs
+    got = [par.evaluate(actor, round_index=r) for r in (0, 1)]
+    par.close()
+    for a, b in zip(ref, got):
+        assert [r["episodes"] for r in a] == [r["episodes"] for r in b]

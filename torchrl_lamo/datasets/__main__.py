@@ -26,6 +26,8 @@ def main(argv=None) -> int:
     g.add_argument("--out", default=None, help="Minari datasets root (default $MINARI_DATASETS_PATH or ~/.minari/datasets)")
     g.add_argument("--policy", default=None, help="a policy .safetensors instead of the committed one")
     g.add_argument("--num-envs", type=int, default=32)
+    g.add_argument("--workers", type=int, default=0,
+                   help="step the envs in worker processes (gymnasium AsyncVectorEnv); the data are the same")
 
     t = sub.add_parser("train-policy", help="train (or resume) a SAC behaviour policy to D4RL-medium level")
     t.add_argument("task", help="hopper, halfcheetah or walker2d")
@@ -54,7 +56,7 @@ def main(argv=None) -> int:
             from .generate import generate_dataset
 
             path = generate_dataset(args.name, transitions=args.transitions, seed=args.seed, out=args.out,
-                                    policy_file=args.policy, num_envs=args.num_envs)
+                                    policy_file=args.policy, num_envs=args.num_envs, workers=args.workers)
             from .buffer import LaMoReplayBuffer
 
             rb = LaMoReplayBuffer(str(path), task=get_task(args.name))

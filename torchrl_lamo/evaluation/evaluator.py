@@ -34,7 +34,7 @@ from functools import partial
 import gymnasium as gym
 import numpy as np
 import torch
-from torchrl.envs import DoubleToFloat, GymWrapper, SerialEnv, TransformedEnv
+from torchrl.envs import DoubleToFloat, GymWrapper, ParallelEnv, SerialEnv, TransformedEnv
 
 from ..modules.inference import LaMoInferenceWrapper
 from ..envs.tasks import Task, get_task
@@ -105,6 +105,10 @@ def _make_sub_env(env_id: str, seed_table: list, index: int) -> TransformedEnv:
     return TransformedEnv(GymWrapper(SeededReset(gym.make(env_id), seed_table, index)), DoubleToFloat())
 
 
+def _make_serial_chunk(env_id: str, seeds: list) -> SerialEnv:
+    return SerialEnv(len(seeds), [partial(_make_sub_env, env_id, seeds, i) for i in range(len(seeds))])
+
+
 def make_eval_env(
     env_id: str,
     seed_table: list,
@@ -114,11 +118,25 @@ def make_eval_env(
     obs_scale: torch.Tensor | None,
     max_steps: int | None = None,
     device: str | torch.device = "cpu",
+    workers: int = 0,
 ) -> TransformedEnv:
     """``SerialEnv`` of one gymnasium env per entry of ``seed_table`` (env ``i`` resets
-    with ``seed_table[i]``, read at reset time), with the policy's transforms."""
-    fns = [partial(_make_sub_env, env_id, seed_table, i) for i in range(len(seed_table))]
-    base = SerialEnv(len(fns), fns, device=device)
+    with ``seed_table[i]``, read at reset time), with the policy's transforms.
+
+    With ``workers > 0`` the envs are split into ``workers`` equal chunks, each a ``SerialEnv``
+    stepped in its own process (a ``ParallelEnv`` of them, batch ``[workers, n / workers]``).
+    The workers get a copy of ``seed_table``: build the env again when the seeds change."""
+    n = len(seed_table)
+    if workers:
+        if n % workers:
+            raise ValueError(f"{n} evaluation envs do not split into {workers} equal worker chunks.")
+        chunk = n // workers
+        table = list(seed_table)  # each worker process holds its own copy
+        fns = [partial(_make_serial_chunk, env_id, table[w * chunk:(w + 1) * chunk]) for w in range(workers)]
+        base = ParallelEnv(workers, fns, device=device, mp_start_method="spawn")
+    else:
+        fns = [partial(_make_sub_env, env_id, seed_table, i) for i in range(n)]
+        base = SerialEnv(n, fns, device=device)
     return TransformedEnv(
         base, policy.env_transforms(obs_loc=obs_loc, obs_scale=obs_scale, max_steps=max_steps, double_to_float=False)
     )
@@ -138,6 +156,11 @@ class Evaluator:
         seed: base seed of the evaluation episodes (see :func:`episode_seeds`).
         device: device the actor lives on (the env batch is moved there).
         autocast_dtype: e.g. ``torch.bfloat16`` for CUDA autocast during the actor calls.
+        workers: step the envs in this many worker processes (``ParallelEnv`` of equal
+            ``SerialEnv`` chunks; the count is lowered to the largest divisor of the number
+            of envs); 0 steps them all in this process. Results are identical either way;
+            workers pay off where cores are free and episodes are long. The worker env is
+            rebuilt each round (its processes hold a copy of the round's seeds).
 
 
     ``evaluate(actor)`` accepts any return-conditioned TensorDict policy that writes
@@ -159,6 +182,7 @@ class Evaluator:
         seed: int = 0,
         device: str | torch.device = "cpu",
         autocast_dtype: torch.dtype | None = None,
+        workers: int = 0,
     ):
         self.task = get_task(task) if isinstance(task, str) else task
         self.targets = parse_targets(targets, self.task)
@@ -176,6 +200,10 @@ class Evaluator:
         self.device = torch.device(device)
         self.autocast_dtype = autocast_dtype
         self._seed_table: list[int] = [0] * self.n_envs
+        if int(workers) < 0:
+            raise ValueError(f"workers must be >= 0, got {workers}.")
+        self.workers = max((w for w in range(1, min(int(workers), self.n_envs) + 1) if self.n_envs % w == 0),
+                           default=0) if workers else 0
         self._env = self._policy = None
         probe = gym.make(self.task.env_id)
         space = probe.action_space
@@ -204,6 +232,8 @@ class Evaluator:
             raise ValueError(f"Expected {self.episodes} seeds, got {len(seeds)}.")
         # Target-major layout: env i runs target i // episodes with seed seeds[i % episodes].
         self._seed_table[:] = [int(s) for s in seeds] * len(self.targets)
+        if self.workers:
+            self.close()  # worker processes hold their own copy of the seeds
         policy, env = self._policy_and_env(actor)
         was_training = actor.training
         actor.eval()
@@ -225,7 +255,11 @@ class Evaluator:
         finally:
             policy.actor = None  # do not keep the caller's actor alive
             actor.train(was_training)
+            if self.workers:
+                self.close()
         wall = time.perf_counter() - start
+        if td.batch_dims > 2:  # [workers, chunk, T] -> [n_envs, T], env order kept
+            td = td.reshape(-1, td.shape[-1])
         returns, lengths = episode_stats(td)
         results = self._summarise(returns, lengths, seeds, wall, env_steps=int(lengths.sum()))
         return (results, td) if return_rollout else results
@@ -233,6 +267,8 @@ class Evaluator:
     def _policy_and_env(self, actor):
         if self._env is None:
             target = torch.tensor(self.targets, dtype=torch.float32).repeat_interleave(self.episodes)
+            if self.workers:
+                target = target.reshape(self.workers, -1)
             self._policy = LaMoInferenceWrapper(
                 actor,
                 context_len=self.context_len,
@@ -251,6 +287,7 @@ class Evaluator:
                 obs_scale=self.obs_scale,
                 max_steps=self.max_episode_steps,
                 device=self.device,
+                workers=self.workers,
             )
         self._policy.actor = actor
         return self._policy, self._env

@@ -32,7 +32,7 @@ __all__ = ["UsageError", "BaseConfig", "paper_task_row", "parse_config", "cli", 
            "SESSION_FIELDS"]
 
 # Options of one invocation, not of the run: they may change on --resume and are never replayed.
-SESSION_FIELDS = ("device", "threads", "stop_after", "progress", "logger", "debug")
+SESSION_FIELDS = ("device", "threads", "stop_after", "progress", "logger", "debug", "eval_workers")
 _NOT_SAVED = ("resume", "overwrite", "stop_after", "config")
 
 
@@ -72,6 +72,8 @@ class BaseConfig:
     targets: str = field(default="paper", metadata={
         "help": "comma-separated raw target returns, or paper / paper-ends / paper-min (the task's paper targets)"})
     eval_max_steps: int = field(default=1000, metadata={"help": "maximum episode length in evaluation"})
+    eval_workers: int = field(default=0, metadata={
+        "help": "step the evaluation envs in N worker processes (ParallelEnv; identical results); 0: in-process"})
     # run
     device: str = field(default="auto", metadata={"help": "auto, cpu, cuda or cuda:N"})
     precision: Literal["auto", "fp32", "bf16"] = field(default="auto", metadata={
@@ -104,6 +106,7 @@ class BaseConfig:
         _check(self.stop_after is None or self.stop_after >= 0, "stop_after", self.stop_after, "must be >= 0")
         _check(0.0 < self.ratio <= 1.0, "ratio", self.ratio, "must be in (0, 1], e.g. 0.01")
         _check(math.isfinite(self.lr) and self.lr > 0, "lr", self.lr, "must be > 0, e.g. 1e-4")
+        _check(self.eval_workers >= 0, "eval_workers", self.eval_workers, "must be >= 0")
         _check(self.weight_decay >= 0, "weight_decay", self.weight_decay, "must be >= 0")
         _check(self.warmup_steps >= 0, "warmup_steps", self.warmup_steps, "must be >= 0")
         _check(self.grad_clip >= 0, "grad_clip", self.grad_clip, "must be >= 0 (0: no clipping)")

@@ -65,7 +65,7 @@ class OfflineSession:
                          context_len=cfg.context_len if context_len is None else context_len,
                          obs_loc=self.data.obs_loc, obs_scale=self.data.obs_scale,
                          return_scale=self.data.return_scale, max_episode_steps=cfg.eval_max_steps, seed=cfg.seed,
-                         device=self.device, autocast_dtype=self.autocast_dtype)
+                         device=self.device, autocast_dtype=self.autocast_dtype, workers=cfg.eval_workers)
 
     def trainer(self, policy: torch.nn.Module, optimizer, scheduler, *, params: dict[str, int],
                 evaluator: Evaluator | None = None, stateful: dict[str, Any] | None = None,
