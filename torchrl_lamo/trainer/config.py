@@ -56,7 +56,7 @@ class BaseConfig:
     ratio: float = field(default=1.0, metadata={"help": "fraction of whole trajectories kept, in (0, 1]"})
     seed: int = field(default=0, metadata={"help": "seed of subsampling, sampler, init, dropout and eval episodes"})
     generate_transitions: int | None = field(
-        default=None, metadata={"help": "if <env>-medium is missing, generate that many transitions under its own id"})
+        default=None, metadata={"help": "if <env>-medium is missing, generate that many transitions under its own id (0: never)"})
     data_seed: int = field(default=0, metadata={"help": "seed of the dataset generation (when generating)"})
     context_len: int = field(default=20, metadata={"help": "K, steps of context"})
     # optimisation
@@ -100,7 +100,9 @@ class BaseConfig:
                     "log_every")
         for name in positive:
             _check(getattr(self, name) >= 1, name, getattr(self, name), "must be >= 1")
-        for name in ("checkpoint_every", "threads", "generate_transitions"):
+        _check(self.generate_transitions is None or self.generate_transitions >= 0, "generate_transitions",
+               self.generate_transitions, "must be >= 0 (0: never generate)")
+        for name in ("checkpoint_every", "threads"):
             v = getattr(self, name)
             _check(v is None or v >= 1, name, v, "must be >= 1 (or omitted)")
         _check(self.stop_after is None or self.stop_after >= 0, "stop_after", self.stop_after, "must be >= 0")

@@ -32,6 +32,7 @@ RESULTS = "results.json"
 CONFIG = "config.yaml"
 CURVE = "curve.png"
 WEIGHTS = "checkpoint.safetensors"
+WEIGHTS_NEXT = "checkpoint.next.safetensors"  # FIX: the weights of a save in progress (see save_checkpoint)
 STATE = "checkpoint_state.pt"
 LOCK = ".lock"
 
@@ -56,14 +57,16 @@ class RunDir:
     ``overwrite`` removes only this module's own files, after the lock is held.
     """
 
-    OWN_FILES = (RESULTS, CONFIG, CURVE, WEIGHTS, STATE)
+    OWN_FILES = (RESULTS, CONFIG, CURVE, WEIGHTS, STATE, WEIGHTS_NEXT)  # FIX: WEIGHTS_NEXT added
 
     def __init__(self, path: str | os.PathLike, *, overwrite: bool = False, resume: bool = False):
         self.path = Path(path)
         self._lock_fd: int | None = None
         flag = "--resume" if resume else "--out"
         if resume:
-            if not (self.path / STATE).exists() or not (self.path / WEIGHTS).exists():
+            # FIX: the first save may have been cut before its weights left WEIGHTS_NEXT
+            if not (self.path / STATE).exists() or not ((self.path / WEIGHTS).exists()
+                                                       or (self.path / WEIGHTS_NEXT).exists()):
                 raise UsageError(f"--resume {self.path}: no checkpoint there ({STATE} and {WEIGHTS}); "
                                  "start a new run with --out.")
             if self.finished() and not overwrite:
@@ -141,9 +144,18 @@ class RunDir:
         atomic_write_bytes(self.path / CONFIG, text.encode())
 
     def save_checkpoint(self, weights: dict[str, torch.Tensor], state: dict[str, Any], metadata: dict[str, str]) -> None:
-        """Weights first, then the state that names their step (checked by :meth:`load_checkpoint`)."""
-        atomic_safetensors(weights, self.path / WEIGHTS, {**metadata, "step": str(state["step"])})
+        """Weights first, then the state that names their step (checked by :meth:`load_checkpoint`).
+
+        FIX (fault tests, kill -9): the new weights go to ``WEIGHTS_NEXT`` and replace ``WEIGHTS``
+        only after the state is on disk. Writing ``WEIGHTS`` in place first left a window (the
+        fsync'ed state write) in which ``kill -9`` made the pair inconsistent and the whole run
+        unresumable; now a save cut anywhere leaves the previous (or the new) pair readable."""
+        atomic_safetensors(weights, self.path / WEIGHTS_NEXT, {**metadata, "step": str(state["step"])})
         atomic_torch_save(state, self.path / STATE)
+        self._promote_weights()
+
+    def _promote_weights(self) -> None:
+        os.replace(self.path / WEIGHTS_NEXT, self.path / WEIGHTS)
 
     def load_checkpoint(self) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
         from safetensors import safe_open
@@ -157,6 +169,10 @@ class RunDir:
                 raise ValueError("not a torchrl_lamo checkpoint state")
         except Exception as err:  # noqa: BLE001 - any failure means the same thing to the user
             raise CheckpointError(f"checkpoint {state_path} cannot be read ({_short(err)}); {fix}.") from None
+        # FIX (see save_checkpoint): a save cut after its state was written left the matching weights
+        # in WEIGHTS_NEXT; finish it. A WEIGHTS_NEXT of another step (cut before the state) is ignored.
+        if (self.path / WEIGHTS_NEXT).exists() and _weights_step(self.path / WEIGHTS_NEXT) == str(state["step"]):
+            self._promote_weights()
         try:
             with safe_open(str(weights_path), framework="pt") as f:
                 wstep = (f.metadata() or {}).get("step")
@@ -168,6 +184,17 @@ class RunDir:
                 f"checkpoint in {self.path} is inconsistent (weights at step {wstep}, state at step {state['step']}): "
                 f"the last save was interrupted; {fix}.")
         return weights, state
+
+
+def _weights_step(path: Path) -> str | None:
+    """The ``step`` in a safetensors file's metadata (``None``: unreadable)."""
+    from safetensors import safe_open
+
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            return (f.metadata() or {}).get("step")
+    except Exception:  # noqa: BLE001 - an unreadable leftover is simply not used
+        return None
 
 
 def _short(err: BaseException) -> str:
