@@ -257,3 +257,16 @@ def test_bf16_precision_trains_and_is_recorded(data_root, lamo, tmp_path):
     res = lamo.main(SMOKE + ["--out", str(tmp_path / "bf16"), "--precision", "bf16"])
     assert res["finished"] and res["train"]["autocast_dtype"] == "bfloat16"
     assert all(isinstance(r["loss_action"], float) and r["loss_action"] > 0 for r in res["train_log"])
+
+
+def test_results_record_the_corpus_actually_used(data_root, lamo, tmp_path):
+    """--lm-source auto resolves to a real corpus; results.json names it (source, blocks, tokens,
+    hash), not "auto". SmolLM2 (1 block) has the tokenizer the language term needs."""
+    res = lamo.main(SMOKE + ["--out", str(tmp_path / "lm"), "--backbone", "smollm2-135m", "--pretrained",
+                             "--n-layers", "1", "--lm-weight", "0.1", "--lm-source", "auto", "--lm-block-len", "32",
+                             "--lm-max-blocks", "16", "--lm-batch-size", "1", "--steps", "3", "--eval-every", "3"])
+    corpus = json.loads((tmp_path / "lm" / "results.json").read_text())["corpus"]
+    assert corpus["source"] in ("wikitext", "python-docs", "pydoc") and corpus["source"] != "auto"
+    assert corpus["num_blocks"] == 16 and corpus["block_len"] == 32 and len(corpus["sha256"]) >= 16
+    assert res["config"]["lm_source"] == "auto"  # what was asked stays in the config
+    assert all(r["language_ce"] > 0 for r in res["train_log"])
