@@ -6,8 +6,8 @@ Each run is one subprocess of an example script, into its own folder
 
 =============  ==========================================================================
 lamo           ``examples/offline_lamo.py --preset P``
-dt-paper       ``examples/offline_lamo.py --preset P --backbone dt-paper --no-pretrained
-               --finetune full --no-mlp-embedding --lm-weight 0 --n-layers 3`` (the paper's DT)
+dt-paper       ``examples/offline_lamo.py --preset P --ablation dt-paper`` (the paper's DT:
+               dt-paper backbone, random init, full fine-tuning, linear embeddings, 3 layers)
 torchrl-dt     ``examples/offline_dt.py --preset P`` (TorchRL's DecisionTransformer + DTLoss)
 bc             ``examples/offline_bc.py --preset P`` (MLP on states)
 =============  ==========================================================================
@@ -47,8 +47,7 @@ ROOT = C.ROOT
 ALGOS = {
     "lamo": dict(script="examples/offline_lamo.py", extra=[], paper="LaMo", label="LaMo (ours)"),
     "dt-paper": dict(script="examples/offline_lamo.py",
-                     extra=["--backbone", "dt-paper", "--no-pretrained", "--finetune", "full",
-                            "--no-mlp-embedding", "--lm-weight", "0", "--n-layers", "3"],
+                     extra=["--ablation", "dt-paper"],
                      paper="DT", label="DT, paper's (LaMo code path)"),
     "torchrl-dt": dict(script="examples/offline_dt.py", extra=[], paper="DT", label="TorchRL DT"),
     "bc": dict(script="examples/offline_bc.py", extra=[], paper="BC", label="BC"),

@@ -13,9 +13,10 @@ trainable weights.
     python examples/offline_lamo.py --resume runs/lamo-hopper-r1-s0      # continue a stopped run
     python examples/offline_lamo.py --config runs/lamo-hopper-r1-s0/config.yaml --out runs/again
 
-The paper's DT baseline is this script on a small random GPT-2 trained fully:
-    python examples/offline_lamo.py --preset paper --backbone dt-paper --no-pretrained \
-        --finetune full --no-mlp-embedding --lm-weight 0
+The paper's ablations are one flag away (on any preset), e.g. the paper's DT baseline (a small
+random GPT-2 trained fully) and "LaMo w/o pre-training":
+    python examples/offline_lamo.py --preset paper --ablation dt-paper
+    python examples/offline_lamo.py --preset cpu --ablation no-pretrain
 """
 
 from __future__ import annotations
@@ -53,6 +54,9 @@ class Config(BaseConfig):
     lm_source: Literal["auto", "wikitext", "python-docs", "pydoc"] = field(
         default="auto", metadata={"help": "language corpus (auto: WikiText-103 where reachable)"})
     lm_max_blocks: int | None = field(default=None, metadata={"help": "use only the first N corpus blocks"})
+    ablation: str | None = field(default=None, metadata={
+        "help": "one of the paper's ablations on top of the preset: " + ", ".join(
+            ["no-pretrain", "full", "frozen", "linear", "lm0", "lm1", "dt-paper"])})
 
     def validate(self) -> None:
         super().validate()
@@ -90,10 +94,23 @@ PRESETS = {
                   lm_weight=0.0, log_every=1),
 }
 
+# The paper's ablations, each one flag away from LaMo at any budget (--preset X --ablation Y).
+ABLATIONS = {
+    "no-pretrain": dict(pretrained=False),  # "LaMo w/o pre-training": same architecture, random init
+    "full": dict(finetune="full"),          # full fine-tuning instead of LoRA
+    "frozen": dict(finetune="frozen"),      # LM frozen, only embeddings and head train
+    "linear": dict(mlp_embedding=False),    # linear embeddings and linear + tanh head (the original DT's)
+    "lm0": dict(lm_weight=0.0),             # no language term
+    "lm1": dict(lm_weight=1.0),             # language term weight 1
+    # The paper's DT: the original DT's 3-layer width-128 GPT-2, random init, trained fully.
+    "dt-paper": dict(backbone="dt-paper", pretrained=False, finetune="full", mlp_embedding=False, lm_weight=0.0,
+                     n_layers=3),
+}
+
 
 def main(argv=None) -> dict:
     cfg = parse_config(Config, PRESETS, argv, description=__doc__.split("\n")[0],
-                       default_preset=lambda: "paper" if cuda_present() else "cpu")
+                       default_preset=lambda: "paper" if cuda_present() else "cpu", ablations=ABLATIONS)
     # Heavy imports after the config is checked: --help and bad flags answer in about a second.
     import torch
 
@@ -103,7 +120,8 @@ def main(argv=None) -> dict:
     from torchrl_lamo.trainer.optim import make_optimizer, warmup_constant
     from torchrl_lamo.trainer.session import OfflineSession
 
-    s = OfflineSession(cfg, "lamo", "LaMo")
+    s = OfflineSession(cfg, "lamo", f"LaMo ({cfg.ablation})" if cfg.ablation else "LaMo",
+                       out_prefix=f"lamo-{cfg.ablation}" if cfg.ablation else None)
     data, device = s.data, s.device
 
     # ---- model: the LaMo actor on the LM backbone, and its loss

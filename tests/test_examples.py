@@ -270,3 +270,22 @@ def test_results_record_the_corpus_actually_used(data_root, lamo, tmp_path):
     assert corpus["num_blocks"] == 16 and corpus["block_len"] == 32 and len(corpus["sha256"]) >= 16
     assert res["config"]["lm_source"] == "auto"  # what was asked stays in the config
     assert all(r["language_ce"] > 0 for r in res["train_log"])
+
+
+def test_ablations_are_one_flag_away(data_root, lamo, tmp_path):
+    from torchrl_lamo.trainer.config import parse_config
+
+    for name, values in lamo.ABLATIONS.items():
+        cfg = parse_config(lamo.Config, lamo.PRESETS, ["--preset", "smoke", "--ablation", name],
+                           ablations=lamo.ABLATIONS)
+        assert cfg.ablation == name and all(getattr(cfg, k) == v for k, v in values.items()), name
+        assert cfg.steps == lamo.PRESETS["smoke"]["steps"]  # the budget stays the preset's
+    # explicit flags win over the ablation
+    cfg = parse_config(lamo.Config, lamo.PRESETS, ["--preset", "smoke", "--ablation", "lm1", "--lm-weight", "0.5"],
+                       ablations=lamo.ABLATIONS)
+    assert cfg.lm_weight == 0.5
+    base = lamo.main(SMOKE + ["--out", str(tmp_path / "base"), "--steps", "3", "--eval-every", "3"])
+    full = lamo.main(SMOKE + ["--out", str(tmp_path / "full"), "--steps", "3", "--eval-every", "3",
+                              "--ablation", "full"])
+    assert full["params"]["backbone_trainable"] == full["params"]["backbone_total"] > base["params"]["backbone_trainable"]
+    assert full["config"]["ablation"] == "full" and "LaMo (full)" in full["config"]["name"]

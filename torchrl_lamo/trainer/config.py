@@ -32,7 +32,8 @@ __all__ = ["UsageError", "BaseConfig", "paper_task_row", "parse_config", "cli", 
            "SESSION_FIELDS"]
 
 # Options of one invocation, not of the run: they may change on --resume and are never replayed.
-SESSION_FIELDS = ("device", "threads", "stop_after", "progress", "logger", "debug", "eval_workers")
+SESSION_FIELDS = ("device", "threads", "stop_after", "progress", "logger", "debug", "eval_workers",
+                  "compile", "compile_mode", "compile_backend")
 _NOT_SAVED = ("resume", "overwrite", "stop_after", "config")
 
 
@@ -80,6 +81,13 @@ class BaseConfig:
         "help": "autocast dtype of the forward passes; auto: bf16 on CUDA and on CPUs with AMX/AVX512-BF16, else "
                 "fp32 (weights, optimiser and losses stay fp32)"})
     threads: int | None = field(default=None, metadata={"help": "torch CPU threads"})
+    compile: bool = field(default=False, metadata={
+        "help": "torch.compile the policy: a LaMoActor's tensor forward (predict: embeddings, LM, head) as one "
+                "graph, for training and evaluation, else the module's forward; checkpoints are the same either way"})
+    compile_mode: Literal["default", "reduce-overhead", "max-autotune-no-cudagraphs"] = field(
+        default="default", metadata={"help": "torch.compile mode with --compile (reduce-overhead: CUDA graphs, CUDA only)"})
+    compile_backend: str = field(default="inductor", metadata={
+        "help": "torch.compile backend with --compile (inductor; aot_eager to debug or to skip code generation)"})
     out: str | None = field(default=None, metadata={"help": "output folder (default runs/<algorithm>-<env>-r<ratio>-s<seed>)"})
     resume: str | None = field(default=None, metadata={"help": "continue the stopped run in this folder"})
     overwrite: bool = field(default=False, metadata={"help": "replace a run in --out"})
@@ -126,6 +134,14 @@ class BaseConfig:
             parse_targets(self.targets, task)
         except ValueError as err:
             raise UsageError(str(err)) from None
+        if self.compile:
+            from .._utils.compile import check_compile_support
+
+            try:  # with --device auto / cuda, OfflineSession checks again once the device is resolved
+                check_compile_support("cpu" if self.device == "cpu" else "cuda", self.compile_mode,
+                                      self.compile_backend, device_checks=self.device == "cpu")
+            except ValueError as err:
+                raise UsageError(str(err)) from None
         if self.device not in ("auto", "cpu") and not self.device.startswith("cuda"):
             raise UsageError(f"--device {self.device}: choose auto, cpu, cuda or cuda:N.")
         if self.logger in ("wandb", "mlflow", "tensorboard"):
@@ -200,12 +216,15 @@ def _saved_config(run_dir: str) -> dict[str, Any]:
 
 # ---------------------------------------------------------------------- parsing
 def parse_config(config_cls, presets: dict[str, dict], argv=None, *, description: str = "",
-                 default_preset: str | None = None):
+                 default_preset: str | None = None, ablations: dict[str, dict] | None = None):
     """Build ``config_cls`` from ``argv`` (see the module docstring); returns the config.
 
     ``presets`` maps a name to a dict of field values, or to a callable ``env -> dict`` for
     presets that depend on the task (``--preset paper`` reads the paper's per-task table).
     ``default_preset`` may be a callable returning the name (evaluated once).
+    ``ablations`` maps ``--ablation NAME`` to field values layered on the preset (so an
+    ablation is one flag away from the method at any budget): defaults < preset < ablation
+    < --config < explicit flags. The config class must have an ``ablation`` field.
     The config is validated (:meth:`BaseConfig.validate`) before it is returned."""
     from transformers import HfArgumentParser
 
@@ -215,7 +234,10 @@ def parse_config(config_cls, presets: dict[str, dict], argv=None, *, description
     pre.add_argument("--config", default=None)
     pre.add_argument("--resume", default=None)
     pre.add_argument("--env", default=None)
+    pre.add_argument("--ablation", default=None)
     known, _ = pre.parse_known_args(argv)
+    if known.ablation is not None and known.ablation not in (ablations or {}):
+        raise UsageError(f"--ablation {known.ablation}: choose one of {', '.join(sorted(ablations or {})) or 'none'}.")
     if known.preset is not None and known.preset not in presets:
         raise UsageError(f"--preset {known.preset}: choose one of {', '.join(sorted(presets))}.")
 
@@ -234,6 +256,9 @@ def parse_config(config_cls, presets: dict[str, dict], argv=None, *, description
                 bundle = bundle(env)
             values.update(bundle)
             values["preset"] = preset
+        if known.ablation is not None:
+            values.update(ablations[known.ablation])
+            values["ablation"] = known.ablation
         if known.config:
             values.update(load_config_file(known.config, config_cls))
     parser.set_defaults(**values)
