@@ -90,3 +90,25 @@ def test_info_describes_the_corpus_used(tokenizer, tmp_path):
     assert again == info  # read from the cache: same content, same hash
     other = LanguageCorpus(tokenizer, source="files", files=[fa], block_len=64, cache_dir=tmp_path / "cache").info()
     assert other["sha256"] != info["sha256"] and other["num_blocks"] > 3
+
+
+def test_heldout_blocks_are_the_stream_end_and_never_sampled(tokenizer, tmp_path):
+    fa = tmp_path / "a.txt"
+    fa.write_text(TEXT_A + TEXT_B)
+    full = LanguageCorpus(tokenizer, source="files", files=[fa], block_len=32, cache_dir=tmp_path / "c")
+    c = LanguageCorpus(tokenizer, source="files", files=[fa], block_len=32, cache_dir=tmp_path / "c",
+                       heldout_blocks=3, max_blocks=1000)
+    n = len(full)
+    assert len(c) == n - 3 and c.heldout.shape == (3, 32)
+    torch.testing.assert_close(c.heldout, full.blocks[n - 3:])
+    torch.testing.assert_close(c.blocks, full.blocks[: n - 3])
+    g = torch.Generator().manual_seed(0)
+    drawn = torch.cat([c.sample(4, g) for _ in range(50)])
+    held = {tuple(b.tolist()) for b in c.heldout}
+    train_rows = {tuple(b.tolist()) for b in c.blocks}
+    # every drawn block is a training block (held-out rows that repeat text elsewhere are fine)
+    assert all(tuple(b.tolist()) in train_rows for b in drawn)
+    assert c.info()["heldout_blocks"] == 3 and len(held) >= 1
+    with pytest.raises(ValueError, match="heldout_blocks"):
+        LanguageCorpus(tokenizer, source="files", files=[fa], block_len=32, cache_dir=tmp_path / "c",
+                       heldout_blocks=n)

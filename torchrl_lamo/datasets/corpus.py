@@ -181,14 +181,18 @@ class LanguageCorpus:
         block_len: tokens per block (1024 in the paper).
         cache_dir: where token ids are cached (default ``$TORCHRL_LAMO_CACHE/corpus``).
         max_blocks: keep only the first blocks (a cost knob).
+        heldout_blocks: set aside the *last* blocks of the token stream, never sampled for
+            training, to measure the LM's language ability as it trains (``heldout``).
 
     Attributes:
-        blocks: LongTensor [num_blocks, block_len] (CPU).
+        blocks: LongTensor [num_blocks, block_len] (CPU), what :meth:`sample` draws from.
+        heldout: LongTensor [heldout_blocks, block_len], disjoint from ``blocks``.
         source: the resolved source; ``num_tokens``: tokens in the stream.
     """
 
     def __init__(self, tokenizer, source: str = "auto", files=None, block_len: int = 1024,
-                 cache_dir: str | os.PathLike | None = None, max_blocks: int | None = None):
+                 cache_dir: str | os.PathLike | None = None, max_blocks: int | None = None,
+                 heldout_blocks: int = 0):
         if block_len < 2:
             raise ValueError(f"block_len must be >= 2, got {block_len}")
         self.block_len = int(block_len)
@@ -213,6 +217,12 @@ class LanguageCorpus:
             raise ValueError(
                 f"the corpus ({self.source}) has {self.num_tokens} tokens, fewer than one block of {self.block_len}"
             )
+        h = int(heldout_blocks)
+        if h < 0 or (h and h >= n):
+            raise ValueError(f"heldout_blocks={h}: the corpus ({self.source}) has {n} blocks of {self.block_len}; "
+                             "hold out fewer than that.")
+        self.heldout = ids[(n - h) * self.block_len: n * self.block_len].view(h, self.block_len).long()
+        n -= h
         if max_blocks is not None:
             n = min(n, int(max_blocks))
         self.blocks = ids[: n * self.block_len].view(n, self.block_len).long()
@@ -241,6 +251,7 @@ class LanguageCorpus:
             "source": self.source,
             "tokenizer": self.tokenizer_name,
             "num_blocks": int(self.blocks.shape[0]),
+            "heldout_blocks": int(self.heldout.shape[0]),
             "block_len": self.block_len,
             "total_tokens": int(self.blocks.numel()),
             "stream_tokens": self.num_tokens,
