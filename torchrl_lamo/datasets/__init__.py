@@ -7,6 +7,8 @@ Public names:
   ``.sample() -> TensorDict[B, K]`` (``observation``, ``action``, ``return_to_go``,
   ``timestep``, ``mask``);
 * :class:`SegmentSampler`: the vectorised K-step segment sampler (a TorchRL ``Sampler``);
+* :class:`TransitionSampler`: single transitions (``observation``, ``action``, ``next``) of the
+  buffer's kept trajectories, for the value-based baselines;
 * :func:`load_minari_tensordict`: verified Minari -> memory-mapped TensorDict loader;
 * :func:`resolve_dataset`, :func:`ensure_dataset`, :func:`generated_dataset_id`;
 * errors: :class:`DatasetNotFoundError`, :class:`UnknownDatasetError`,
@@ -25,6 +27,7 @@ from .errors import DatasetCorruptError, DatasetNotFoundError, InvalidDataError,
 from .generate import generate_dataset
 from .loader import load_minari_tensordict
 from .resolve import ResolvedDataset, ensure_dataset, generated_dataset_id, minari_root, resolve_dataset
+from .transitions import TransitionSampler
 
 _LAZY = {  # the SAC behaviour module (torchrl objectives/collectors) loads on first use
     "BatchedPolicy": "behavior",
@@ -47,6 +50,7 @@ __all__ = [
     "LanguageCorpus",
     "ResolvedDataset",
     "SegmentSampler",
+    "TransitionSampler",
     "UnknownDatasetError",
     "ensure_dataset",
     "evaluate_policy",
