@@ -161,6 +161,10 @@ class Evaluator:
             of envs); 0 steps them all in this process. Results are identical either way;
             workers pay off where cores are free and episodes are long. The worker env is
             rebuilt each round (its processes hold a copy of the round's seeds).
+        compile, compile_mode, compile_backend: ``torch.compile`` the actor in place before
+            its first call (:func:`torchrl_lamo._utils.compile.compile_policy`: a ``LaMoActor``'s
+            ``predict`` as one graph, else ``module.compile()``; idempotent, state-dict keys
+            unchanged). The first round then includes the compile of the no-grad graph.
 
 
     ``evaluate(actor)`` accepts any return-conditioned TensorDict policy that writes
@@ -183,6 +187,9 @@ class Evaluator:
         device: str | torch.device = "cpu",
         autocast_dtype: torch.dtype | None = None,
         workers: int = 0,
+        compile: bool = False,
+        compile_mode: str = "default",
+        compile_backend: str = "inductor",
     ):
         self.task = get_task(task) if isinstance(task, str) else task
         self.targets = parse_targets(targets, self.task)
@@ -199,6 +206,7 @@ class Evaluator:
         self.seed = int(seed)
         self.device = torch.device(device)
         self.autocast_dtype = autocast_dtype
+        self.compile, self.compile_mode, self.compile_backend = bool(compile), compile_mode, compile_backend
         self._seed_table: list[int] = [0] * self.n_envs
         if int(workers) < 0:
             raise ValueError(f"workers must be >= 0, got {workers}.")
@@ -234,6 +242,10 @@ class Evaluator:
         self._seed_table[:] = [int(s) for s in seeds] * len(self.targets)
         if self.workers:
             self.close()  # worker processes hold their own copy of the seeds
+        if self.compile:
+            from .._utils.compile import compile_policy
+
+            compile_policy(actor, mode=self.compile_mode, backend=self.compile_backend)
         policy, env = self._policy_and_env(actor)
         was_training = actor.training
         actor.eval()

@@ -81,6 +81,12 @@ class OfflineTrainer:
         autocast_dtype: dtype of ``torch.autocast`` around the loss (``None``: fp32).
         device: the device of the model.
         resume: continue from the checkpoint in ``run``.
+        compile: ``torch.compile`` the model in place before the first step
+            (:func:`torchrl_lamo._utils.compile.compile_policy`: a ``LaMoActor``'s ``predict``
+            as one graph, else ``module.compile()``; state-dict keys unchanged, so checkpoints
+            resume the same with and without it); ``compile_mode``, ``compile_backend``: its
+            ``mode`` and ``backend``. ``results["train"]["compile"]`` records what ran and the
+            first step's time of this invocation (the compile, when on).
     """
 
     def __init__(self, *, run: RunDir, model: torch.nn.Module, optimizer: torch.optim.Optimizer, scheduler,
@@ -91,7 +97,8 @@ class OfflineTrainer:
                  device: torch.device = torch.device("cpu"), stateful: Mapping[str, Any] | None = None,
                  trainable_state: Callable[[], dict] | None = None,
                  load_trainable_state: Callable[[dict], None] | None = None,
-                 resume: bool = False, progress: bool = True, name: str = "run"):
+                 resume: bool = False, progress: bool = True, name: str = "run", compile: bool = False,
+                 compile_mode: str = "default", compile_backend: str = "inductor"):
         self.run, self.model, self.optimizer, self.scheduler = run, model, optimizer, scheduler
         self.evaluate_fn, self.header = evaluate, header
         self.total_steps, self.eval_every, self.batch_size = int(steps), int(eval_every), int(batch_size)
@@ -111,6 +118,13 @@ class OfflineTrainer:
         self._session_steps = 0
         self._bar = None
         self.last_score: float | None = None
+        self.compile_info: dict = {"enabled": False}
+        if compile:
+            from .._utils.compile import compile_policy
+
+            self.compile_info = compile_policy(model, mode=compile_mode, backend=compile_backend)
+        self.first_step_s: float | None = None  # of this invocation: includes the compile when on
+        self.first_eval_s: float | None = None
         if resume:
             self._load()
 
@@ -172,7 +186,10 @@ class OfflineTrainer:
         self.scheduler.step()
         st.step += 1
         st.samples += self.batch_size
-        st.wall_time_s += time.perf_counter() - self._t_step
+        dt = time.perf_counter() - self._t_step
+        st.wall_time_s += dt
+        if self.first_step_s is None:
+            self.first_step_s = dt
         self._session_steps += 1
         self._updated = True
         if st.step % self.log_every == 0 or st.step == self.total_steps:
@@ -206,6 +223,8 @@ class OfflineTrainer:
                 "final_loss_action": last.get("loss_action"),
                 "final_loss_language": last.get("loss_language"),
                 "autocast_dtype": None if self.autocast_dtype is None else str(self.autocast_dtype).split(".")[-1],
+                "compile": {**self.compile_info, "first_step_s": self.first_step_s,
+                            "first_eval_round_s": self.first_eval_s},
             },
             "train_log": st.train_log,
         }
@@ -236,7 +255,10 @@ class OfflineTrainer:
         t0 = time.perf_counter()
         rows = self.evaluate_fn(st.step // self.eval_every)
         self._phase = "between"
-        st.eval_time_s += time.perf_counter() - t0
+        dt = time.perf_counter() - t0
+        st.eval_time_s += dt
+        if self.first_eval_s is None:
+            self.first_eval_s = dt
         st.evals.extend({"step": st.step, **r} for r in rows)  # only once the whole round is done
         self.last_score = max(r["normalized_score"] for r in rows)
         for r in rows:

@@ -42,6 +42,8 @@ class OfflineSession:
         except (ValueError, RuntimeError) as err:
             raise UsageError(str(err).splitlines()[0]) from None
         self.autocast_dtype = _resolve_precision(cfg.precision, self.device)
+        if cfg.compile:  # before the run folder exists: an unsupported setup is a one-line usage error
+            _check_compile(cfg, self.device)
         self._threads_before = torch.get_num_threads()  # restored by report(): main() may run in-process
         if cfg.threads:
             torch.set_num_threads(cfg.threads)
@@ -65,12 +67,17 @@ class OfflineSession:
                          context_len=cfg.context_len if context_len is None else context_len,
                          obs_loc=self.data.obs_loc, obs_scale=self.data.obs_scale,
                          return_scale=self.data.return_scale, max_episode_steps=cfg.eval_max_steps, seed=cfg.seed,
-                         device=self.device, autocast_dtype=self.autocast_dtype, workers=cfg.eval_workers)
+                         device=self.device, autocast_dtype=self.autocast_dtype, workers=cfg.eval_workers,
+                         compile=cfg.compile, compile_mode=cfg.compile_mode, compile_backend=cfg.compile_backend)
 
     def trainer(self, policy: torch.nn.Module, optimizer, scheduler, *, params: dict[str, int],
                 evaluator: Evaluator | None = None, stateful: dict[str, Any] | None = None,
                 extra_header: dict | None = None, **kwargs) -> OfflineTrainer:
-        """The :class:`OfflineTrainer` of this run (its evaluator runs ``policy``)."""
+        """The :class:`OfflineTrainer` of this run (its evaluator runs ``policy``).
+
+        With ``--compile`` the trainer compiles ``policy`` in place (see
+        :mod:`torchrl_lamo._utils.compile`), so the loss and the evaluator run the compiled
+        forward with no change to the script."""
         cfg = self.cfg
         evaluator = evaluator or self.evaluator()
         self._evaluator = evaluator
@@ -82,7 +89,8 @@ class OfflineSession:
             log_every=cfg.log_every, stop_after=cfg.stop_after, logger=self.logger,
             autocast_dtype=self.autocast_dtype, device=self.device,
             stateful={"sampler": self.data, **(stateful or {})}, resume=bool(cfg.resume), progress=cfg.progress,
-            name=self.name, **kwargs)
+            name=self.name, **{"compile": cfg.compile, "compile_mode": cfg.compile_mode,
+                               "compile_backend": cfg.compile_backend, **kwargs})
 
     def header(self, params: dict[str, int], extra: dict) -> dict:
         cfg = self.cfg
@@ -122,5 +130,14 @@ def _resolve_precision(name: str, device: torch.device):
 
     try:
         return resolve_precision(name, device)
+    except ValueError as err:
+        raise UsageError(str(err)) from None
+
+
+def _check_compile(cfg: BaseConfig, device: torch.device) -> None:
+    from .._utils.compile import check_compile_support
+
+    try:
+        check_compile_support(device, cfg.compile_mode, cfg.compile_backend)
     except ValueError as err:
         raise UsageError(str(err)) from None
