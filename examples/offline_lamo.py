@@ -54,12 +54,19 @@ class Config(BaseConfig):
     lm_source: Literal["auto", "wikitext", "python-docs", "pydoc"] = field(
         default="auto", metadata={"help": "language corpus (auto: WikiText-103 where reachable)"})
     lm_max_blocks: int | None = field(default=None, metadata={"help": "use only the first N corpus blocks"})
+    lm_heldout_blocks: int = field(default=0, metadata={
+        "help": "hold out the corpus's last N blocks (never trained on) and report the LM's CE on them at each "
+                "evaluation: its language ability (0: off)"})
+    lm_attn_dropout: bool = field(default=True, metadata={
+        "help": "attention dropout on the language batch as in training (paper); off: faster on CPU"})
     ablation: str | None = field(default=None, metadata={
         "help": "one of the paper's ablations on top of the preset: " + ", ".join(
             ["no-pretrain", "full", "frozen", "linear", "lm0", "lm1", "dt-paper"])})
 
     def validate(self) -> None:
         super().validate()
+        if self.lm_heldout_blocks < 0:
+            raise UsageError(f"--lm-heldout-blocks {self.lm_heldout_blocks}: must be >= 0.")
         for name in ("lora_rank", "lm_batch_size", "lm_block_len"):
             if getattr(self, name) < 1:
                 raise UsageError(f"--{name.replace('_', '-')} {getattr(self, name)}: must be >= 1.")
@@ -77,7 +84,7 @@ PRESETS = {
     # weight decay is 1e-4, the other MuJoCo tasks' 1e-5.
     "paper": lambda env: dict(
         backbone="gpt2", pretrained=True, finetune="lora", warmup_steps=2500, grad_clip=0.25, eval_every=2500,
-        eval_episodes=20, targets="paper", lm_weight=0.1, lm_batch_size=2, lm_block_len=1024,
+        eval_episodes=20, targets="paper", lm_weight=0.1, lm_batch_size=2, lm_block_len=1024, lm_heldout_blocks=8,
         **paper_task_row(env, "lr", "weight_decay", "context_len", "steps", "batch_size", "lora_rank")),
     # < 10 min on 2 CPU cores, dataset generation included: the offline SmolLM2-135M (first 2 of its
     # 30 blocks, LoRA), short contexts and batches, a larger learning rate for the short budget, and
@@ -129,7 +136,7 @@ def main(argv=None) -> dict:
         obs_dim=data.obs_dim, act_dim=data.act_dim, backbone=cfg.backbone, pretrained=cfg.pretrained,
         n_layers=cfg.n_layers, finetune=cfg.finetune, lora_rank=cfg.lora_rank, lora_alpha=cfg.lora_alpha,
         lora_dropout=cfg.lora_dropout, mlp_embedding=cfg.mlp_embedding, max_ep_len=s.task.max_ep_len,
-        seed=cfg.seed)).to(device)
+        seed=cfg.seed, language_attn_dropout=cfg.lm_attn_dropout)).to(device)
     params = actor.parameter_counts()
     print(f"params: total {params['total']:,}, trainable {params['trainable']:,} "
           f"(backbone {params['backbone_trainable']:,} of {params['backbone_total']:,})")
@@ -144,7 +151,8 @@ def main(argv=None) -> dict:
     trainer = s.trainer(actor, optimizer, scheduler, params=params, stateful={"language_rng": GeneratorState(lang_gen)},
                         extra_header={"corpus": corpus.info() if corpus is not None else None},
                         trainable_state=actor.trainable_state_dict,
-                        load_trainable_state=actor.load_trainable_state_dict)
+                        load_trainable_state=actor.load_trainable_state_dict,
+                        extra_evaluate=_heldout_language_ce(actor, corpus, cfg.lm_batch_size, device))
 
     # ---- the loop
     for _ in trainer.steps():
@@ -157,8 +165,31 @@ def main(argv=None) -> dict:
     return s.report(trainer.finish())
 
 
+def _heldout_language_ce(actor, corpus, batch_size: int, device):
+    """At each evaluation: the LM's next-token CE on the held-out blocks (eval mode, no grad)."""
+    if corpus is None or len(corpus.heldout) == 0:
+        return None
+    import torch
+
+    def evaluate() -> dict[str, float]:
+        was_training = actor.training
+        actor.eval()
+        total, n = 0.0, 0
+        try:
+            with torch.no_grad():
+                for i in range(0, len(corpus.heldout), batch_size):
+                    ids = corpus.heldout[i:i + batch_size].to(device)
+                    total += float(actor.backbone.language_loss(ids)) * len(ids)
+                    n += len(ids)
+        finally:
+            actor.train(was_training)
+        return {"heldout_language_ce": total / n}
+
+    return evaluate
+
+
 def _language_corpus(cfg: Config):
-    if cfg.lm_weight == 0:
+    if cfg.lm_weight == 0 and cfg.lm_heldout_blocks == 0:
         return None  # no language forward at all (the reference code runs it even at lambda 0)
     from torchrl_lamo import load_tokenizer
     from torchrl_lamo.datasets import LanguageCorpus
@@ -166,9 +197,14 @@ def _language_corpus(cfg: Config):
     try:
         tokenizer = load_tokenizer(cfg.backbone)
     except ValueError as err:
-        raise UsageError(f"--lm-weight {cfg.lm_weight} needs the backbone's tokenizer: {err} "
-                         "Use --lm-weight 0 with this backbone.") from None
-    corpus = LanguageCorpus(tokenizer, source=cfg.lm_source, block_len=cfg.lm_block_len, max_blocks=cfg.lm_max_blocks)
+        raise UsageError(f"--lm-weight {cfg.lm_weight} / --lm-heldout-blocks {cfg.lm_heldout_blocks} need the "
+                         f"backbone's tokenizer: {err} Use --lm-weight 0 --lm-heldout-blocks 0 with this backbone.") \
+            from None
+    try:
+        corpus = LanguageCorpus(tokenizer, source=cfg.lm_source, block_len=cfg.lm_block_len,
+                                max_blocks=cfg.lm_max_blocks, heldout_blocks=cfg.lm_heldout_blocks)
+    except ValueError as err:
+        raise UsageError(f"--lm-heldout-blocks {cfg.lm_heldout_blocks}: {err}") from None
     print(f"language corpus: {corpus.source}, {len(corpus)} blocks of {cfg.lm_block_len} tokens")
     return corpus
 

@@ -205,7 +205,8 @@ def test_lora_on_unknown_family_needs_target_modules():
 # ---------------------------------------------------------------------- built-in offline LM
 @pytest.fixture(scope="module")
 def smollm2():
-    return load_backbone(SMOLLM2_NAME), load_tokenizer(SMOLLM2_NAME)
+    # Uncached: the weight cache of all 30 blocks would write ~540 MB into the session folder.
+    return load_backbone(SMOLLM2_NAME, gguf_cache=False), load_tokenizer(SMOLLM2_NAME)
 
 
 def test_builtin_offline_backbone_is_really_pretrained(smollm2):
@@ -239,3 +240,201 @@ def test_language_loss_gradients_match_plain_lm_loss(name):
     ref = torch.autograd.grad(backbone.lm(input_ids=ids, labels=ids).loss, lora)
     for a, b in zip(ours, ref):
         torch.testing.assert_close(a, b, atol=1e-6, rtol=1e-4)
+
+
+# ---------------------------------------------------------------------- GGUF weight cache
+def _same_state(a, b):
+    sa, sb = a.lm.state_dict(), b.lm.state_dict()
+    assert list(sa) == list(sb)
+    for k in sa:
+        assert sa[k].dtype == sb[k].dtype and torch.equal(sa[k], sb[k]), k
+    for (na, x), (nb, y) in zip(a.lm.named_buffers(), b.lm.named_buffers()):  # non-persistent ones too
+        assert na == nb and torch.equal(x, y), na
+    assert a.lm.config.to_dict() == b.lm.config.to_dict()
+    assert type(a.lm) is type(b.lm) and a.lm.training == b.lm.training
+    assert (a.lm.lm_head.weight is a.lm.model.embed_tokens.weight) == (b.lm.lm_head.weight is b.lm.model.embed_tokens.weight)
+
+
+def _same_language_loss(a, b, vocab):
+    ids = torch.randint(0, vocab, (2, 33), generator=torch.Generator().manual_seed(0))
+    a.eval(), b.eval()
+    with torch.no_grad():
+        la, lb = a.language_loss(ids), b.language_loss(ids)
+    assert torch.equal(la, lb), (la.item(), lb.item())
+
+
+@pytest.fixture
+def fake_gguf(tmp_path, monkeypatch):
+    """The cache machinery on a stand-in GGUF file: a seeded llama-tiny (tied embeddings)
+    plays the slow dequantised load; ``calls`` records every such slow load."""
+    gguf = tmp_path / "fake.gguf"
+    gguf.write_bytes(b"GGUF" + bytes(range(256)) * 64)
+    monkeypatch.setenv("TORCHRL_LAMO_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setattr(bb, "_cached_gguf_source", lambda cfg: gguf if cfg.gguf_cache else None)
+    real, calls = bb._load_truncated, []
+
+    def slow(cfg):
+        calls.append(cfg.n_layers)
+        lm = real(bb.BackboneConfig("llama-tiny", pretrained=False, n_layers=cfg.n_layers, seed=0)).eval()
+        lm.config.dtype = torch.float32  # as from_pretrained(gguf_file=..., dtype=torch.float32) records it
+        return lm
+
+    monkeypatch.setattr(bb, "_load_truncated", slow)
+    return gguf, calls
+
+
+def _cache_files(tmp_path):
+    return sorted((tmp_path / "cache" / "backbones").glob("*.safetensors"))
+
+
+def test_gguf_cache_round_trip_is_bit_identical_and_never_unpickles(fake_gguf, tmp_path, monkeypatch):
+    gguf, calls = fake_gguf
+    cold = load_backbone(str(gguf), n_layers=1)
+    assert calls == [1] and len(_cache_files(tmp_path)) == 1
+    import pickle
+
+    def no_unpickling(*a, **k):
+        raise AssertionError("the cache must not unpickle")
+
+    with monkeypatch.context() as m:
+        for mod, attr in ((pickle, "load"), (pickle, "loads"), (pickle, "Unpickler"), (torch, "load")):
+            m.setattr(mod, attr, no_unpickling)
+        warm = load_backbone(str(gguf), n_layers=1)
+    assert calls == [1]  # read from the cache
+    _same_state(cold, warm)
+    assert warm.lm.lm_head.weight is warm.lm.model.embed_tokens.weight  # the tie survives
+    _same_language_loss(cold, warm, 1024)
+
+
+def test_gguf_cache_is_keyed_by_n_layers_and_file_content(fake_gguf, tmp_path):
+    gguf, calls = fake_gguf
+    load_backbone(str(gguf), n_layers=1)
+    load_backbone(str(gguf), n_layers=2)
+    load_backbone(str(gguf), n_layers=2)
+    assert calls == [1, 2] and len(_cache_files(tmp_path)) == 2
+    gguf.write_bytes(gguf.read_bytes()[:-1] + b"x")  # same size, new content
+    load_backbone(str(gguf), n_layers=2)
+    assert calls == [1, 2, 2] and len(_cache_files(tmp_path)) == 3
+    load_backbone(str(gguf), n_layers=2, gguf_cache=False)
+    assert calls == [1, 2, 2, 2]
+
+
+@pytest.mark.parametrize("damage", ["flip-data-byte", "truncate", "garbage-header", "empty"])
+def test_corrupt_gguf_cache_is_detected_and_rebuilt(fake_gguf, tmp_path, damage):
+    gguf, calls = fake_gguf
+    cold = load_backbone(str(gguf), n_layers=1)
+    (path,) = _cache_files(tmp_path)
+    raw = bytearray(path.read_bytes())
+    if damage == "flip-data-byte":
+        raw[-100] ^= 0x01
+    elif damage == "truncate":
+        raw = raw[: len(raw) // 2]
+    elif damage == "garbage-header":
+        raw[8:40] = b"#" * 32
+    else:
+        raw = b""
+    path.write_bytes(bytes(raw))
+    with pytest.warns(UserWarning, match=rf"Backbone cache {path} is unusable \(.*\); rebuilding it") as record:
+        again = load_backbone(str(gguf), n_layers=1)
+    assert len(str(record[0].message).splitlines()) == 1
+    assert calls == [1, 1]
+    _same_state(cold, again)
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        third = load_backbone(str(gguf), n_layers=1)  # the rebuilt file is valid
+    assert calls == [1, 1]
+    _same_state(cold, third)
+
+
+def test_unwritable_gguf_cache_still_loads(fake_gguf, tmp_path, monkeypatch):
+    gguf, calls = fake_gguf
+    blocker = tmp_path / "not-a-dir"
+    blocker.write_text("")
+    monkeypatch.setenv("TORCHRL_LAMO_CACHE", str(blocker))
+    with pytest.warns(UserWarning, match="Could not write the backbone cache"):
+        backbone = load_backbone(str(gguf), n_layers=1)
+    assert calls == [1] and backbone.num_layers == 1
+
+
+def test_smollm2_cached_load_equals_gguf_load(tmp_path, monkeypatch):
+    """The real file: the first load dequantises the GGUF (and writes the cache), the second
+    reads only the cache; weights, buffers, config and the language loss are identical."""
+    monkeypatch.setenv("TORCHRL_LAMO_CACHE", str(tmp_path / "cache"))
+    cold = load_backbone(SMOLLM2_NAME, n_layers=2)
+    assert len(_cache_files(tmp_path)) == 1
+    with monkeypatch.context() as m:
+        m.setattr(bb, "_load_causal_lm", lambda cfg: pytest.fail("read the GGUF file again"))
+        warm = load_backbone(SMOLLM2_NAME, n_layers=2)
+    assert warm.num_layers == 2 and warm.family == "llama"
+    _same_state(cold, warm)
+    _same_language_loss(cold, warm, cold.lm.config.vocab_size)
+
+
+# ---------------------------------------------------------------------- language attention dropout
+def _attention_dropout_only(backbone, p=0.5):
+    """Attention-probability dropout ``p``; every other dropout (residual, MLP, embedding) 0."""
+    for module in backbone.lm.modules():
+        if isinstance(module, torch.nn.Dropout):
+            module.p = 0.0
+    for module in backbone._attention_modules():
+        if hasattr(module, "attn_dropout"):
+            module.attn_dropout.p = p  # GPT-2
+        else:
+            module.attention_dropout = p  # Llama
+    return backbone
+
+
+@pytest.mark.parametrize("name", ["gpt2-tiny", "llama-tiny"])
+def test_language_attn_dropout_off_is_deterministic_and_equals_eval(name):
+    backbone = load_backbone(name, pretrained=False, seed=0, language_attn_dropout=False)
+    backbone.set_finetune_mode("lora", lora_dropout=0.0)
+    _attention_dropout_only(backbone)
+    ids = torch.randint(0, 1024, (2, 48), generator=torch.Generator().manual_seed(0))
+    backbone.eval()
+    ref = backbone.language_loss(ids)
+    backbone.train()
+    modes = {n: m.training for n, m in backbone.named_modules()}
+    off = [backbone.language_loss(ids) for _ in range(2)]
+    assert {n: m.training for n, m in backbone.named_modules()} == modes  # flags restored
+    torch.testing.assert_close(off[0], off[1], rtol=0, atol=0)
+    torch.testing.assert_close(off[0], ref, rtol=1e-6, atol=1e-6)
+    # Per call, and the default: attention dropout on, so train mode is stochastic.
+    on = [backbone.language_loss(ids, attn_dropout=True) for _ in range(2)]
+    assert not torch.equal(on[0], on[1]) and not torch.equal(on[0], ref)
+    backbone.language_attn_dropout = True
+    assert not torch.equal(backbone.language_loss(ids), backbone.language_loss(ids))
+
+
+def test_language_attn_dropout_off_keeps_residual_dropout():
+    """With GPT-2's own dropouts (attn 0.1, residual 0.1, embedding 0.1): switching attention
+    dropout off gives exactly the loss of the same model with ``attn_pdrop=0`` under the same
+    seed -- residual, embedding and LoRA dropout still act (train mode stays stochastic)."""
+    ids = torch.randint(0, 1024, (2, 48), generator=torch.Generator().manual_seed(0))
+
+    def loss(seed, attn_p=None, **kw):
+        backbone = load_backbone("gpt2-tiny", pretrained=False, seed=0, **kw)
+        backbone.set_finetune_mode("lora", seed=0)
+        if attn_p is not None:
+            for module in backbone._attention_modules():
+                module.attn_dropout.p = attn_p
+        backbone.train()
+        torch.manual_seed(seed)
+        return backbone.language_loss(ids)
+
+    off = loss(0, language_attn_dropout=False)
+    torch.testing.assert_close(off, loss(0, attn_p=0.0), rtol=0, atol=0)
+    assert not torch.equal(off, loss(1, language_attn_dropout=False))  # residual dropout still random
+    assert not torch.equal(off, loss(0))  # the default keeps attention dropout
+
+
+def test_language_attn_dropout_default_and_plumbing():
+    from torchrl_lamo import LaMoActor, LaMoConfig
+
+    assert bb.BackboneConfig().language_attn_dropout is True
+    assert LaMoConfig(obs_dim=3, act_dim=2).language_attn_dropout is True
+    assert load_backbone("gpt2-tiny", pretrained=False).language_attn_dropout is True
+    actor = LaMoActor(LaMoConfig(obs_dim=3, act_dim=2, backbone="gpt2-tiny", pretrained=False,
+                                 language_attn_dropout=False))
+    assert actor.backbone.language_attn_dropout is False

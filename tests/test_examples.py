@@ -289,3 +289,26 @@ def test_ablations_are_one_flag_away(data_root, lamo, tmp_path):
                               "--ablation", "full"])
     assert full["params"]["backbone_trainable"] == full["params"]["backbone_total"] > base["params"]["backbone_trainable"]
     assert full["config"]["ablation"] == "full" and "LaMo (full)" in full["config"]["name"]
+
+
+def test_heldout_language_ce_is_tracked_and_exact(data_root, lamo, tmp_path):
+    """--lm-heldout-blocks: the LM's CE on held-out blocks at each evaluation, in results.json,
+    the logger and curve.png. With the LM frozen (--finetune frozen, lambda 0) the LM never
+    changes, so the value must equal the plain pre-trained LM's CE on those blocks."""
+    from torchrl_lamo import load_backbone, load_tokenizer
+    from torchrl_lamo.datasets import LanguageCorpus
+
+    args = ["--backbone", "smollm2-135m", "--pretrained", "--n-layers", "1", "--finetune", "frozen",
+            "--lm-weight", "0", "--lm-heldout-blocks", "3", "--lm-source", "pydoc", "--lm-block-len", "32",
+            "--lm-batch-size", "2", "--steps", "4", "--eval-every", "2"]
+    res = lamo.main(SMOKE + ["--out", str(tmp_path / "held")] + args)
+    extra = res["extra_evals"]
+    assert [e["step"] for e in extra] == [2, 4]
+    corpus = LanguageCorpus(load_tokenizer("smollm2-135m"), source="pydoc", block_len=32, heldout_blocks=3)
+    lm = load_backbone("smollm2-135m", n_layers=1).eval()
+    with torch.no_grad():
+        ref = (float(lm.language_loss(corpus.heldout[:2])) * 2 + float(lm.language_loss(corpus.heldout[2:]))) / 3
+    for e in extra:
+        assert e["heldout_language_ce"] == pytest.approx(ref, rel=1e-5)
+    assert next((tmp_path / "held" / "logs").rglob("heldout_language_ce.csv")).read_text().count("\n") == 2
+    assert res["corpus"]["heldout_blocks"] == 3

@@ -51,6 +51,9 @@ class LaMoConfig:
         action_space: ``"continuous"`` (an action vector, MSE loss) or ``"discrete"``
             (an action index, logits head, cross-entropy loss).
         seed: seed for every random initialisation in the actor.
+        language_attn_dropout: keep attention dropout on the language-loss batch (paper,
+            default); ``False`` runs that batch without it (see
+            :attr:`~torchrl_lamo.backbones.BackboneConfig.language_attn_dropout`).
     """
 
     obs_dim: int
@@ -69,6 +72,7 @@ class LaMoConfig:
     obs_shape: tuple[int, ...] | None = None
     state_encoder: str = "auto"
     action_space: str = "continuous"
+    language_attn_dropout: bool = True
 
     def __post_init__(self):
         if self.obs_shape is None:
@@ -142,6 +146,7 @@ class LaMoActor(TensorDictModuleBase):
                 )
             )
         self.backbone = backbone
+        backbone.language_attn_dropout = config.language_attn_dropout
         backbone.set_finetune_mode(
             config.finetune,
             lora_rank=config.lora_rank,

@@ -13,15 +13,28 @@ Two entry points are exposed by :class:`LanguageBackbone`:
 * :meth:`LanguageBackbone.language_loss` -- the auxiliary language path: token ids
   go through the LM's own token embedding, positions, the same adapted blocks and
   the LM head, and the next-token cross-entropy is computed in chunks so no full
-  ``[tokens, vocab]`` fp32 logits tensor is ever kept for backward.
+  ``[tokens, vocab]`` fp32 logits tensor is ever kept for backward. Its attention
+  dropout can be switched off (:attr:`BackboneConfig.language_attn_dropout`).
+
+GGUF checkpoints (the offline ``smollm2-135m``) are slow to load through
+``transformers``: it parses the whole file's metadata twice and dequantises every
+block, 15-30 s for SmolLM2-135M on 2 CPU cores even when only 2 of its 30 blocks are kept. The
+first load therefore stores the kept, dequantised weights and the (truncated) config
+in one safetensors file under ``$TORCHRL_LAMO_CACHE/backbones`` (default
+``~/.cache/torchrl_lamo``); later loads read that file instead (see
+:func:`_gguf_cache_path` for the key and :func:`_read_gguf_cache` for the checks).
 """
 
 from __future__ import annotations
 
 import contextlib
+import hashlib
+import importlib.metadata
 import importlib.util
 import inspect
+import json
 import os
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -29,6 +42,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 from torch.utils.checkpoint import checkpoint
+
+from .._utils.io import atomic_path
 
 __all__ = [
     "BackboneConfig",
@@ -128,6 +143,16 @@ class BackboneConfig:
         gguf_file: file name inside the ``name`` directory when loading a GGUF checkpoint.
         attn_implementation: attention kernel for transformers (``"sdpa"`` by default).
         seed: seed for the random initialisation when ``pretrained=False``.
+        gguf_cache: for a pre-trained GGUF checkpoint, keep the dequantised kept blocks
+            in a safetensors cache (built on first use, see the module docstring);
+            ``False`` always loads from the GGUF file.
+        language_attn_dropout: run :meth:`LanguageBackbone.language_loss` with the LM's
+            attention-probability dropout as in training (``True``, the paper and the
+            default). ``False`` switches off only the attention dropout of the language
+            batch (the RL path is unchanged): on CPU this lets SDPA use its fused kernel
+            instead of materialising ``[B, heads, T, T]`` probabilities. Residual, MLP,
+            embedding and LoRA dropout still follow the module's train/eval mode.
+            A no-op for LMs without attention dropout (Llama-family configs, SmolLM2).
     """
 
     name: str = "gpt2"
@@ -136,6 +161,8 @@ class BackboneConfig:
     gguf_file: str | None = None
     attn_implementation: str = "sdpa"
     seed: int | None = None
+    gguf_cache: bool = True
+    language_attn_dropout: bool = True
 
 
 def smollm2_gguf_path() -> Path:
@@ -402,11 +429,56 @@ class LanguageBackbone(nn.Module):
             self._zero_positions.active = False
         return out.last_hidden_state
 
+    @property
+    def language_attn_dropout(self) -> bool:
+        """Whether :meth:`language_loss` keeps attention dropout (see :class:`BackboneConfig`)."""
+        return self.backbone_config.language_attn_dropout
+
+    @language_attn_dropout.setter
+    def language_attn_dropout(self, value: bool) -> None:
+        self.backbone_config.language_attn_dropout = bool(value)
+
+    def _attention_modules(self) -> list[nn.Module]:
+        """The self-attention modules of the blocks (``GPT2Attention``, ``LlamaAttention``, ...)."""
+        found = [m for m in self.decoder.modules() if type(m).__name__.endswith("Attention")]
+        if not found:
+            raise ValueError(
+                f"No attention modules (class name ending in 'Attention') found in backbone "
+                f"{self.backbone_config.name!r}; language_attn_dropout=False cannot be applied."
+            )
+        return found
+
+    @contextlib.contextmanager
+    def _attention_dropout_off(self):
+        """Attention-probability dropout off, everything else as it is.
+
+        Hugging Face attention modules apply that dropout only while their own
+        ``training`` flag is set (``dropout=p if self.training else 0.0``; GPT-2's eager
+        path also through its ``attn_dropout`` child). Those flags alone are cleared --
+        not recursively, so the residual dropout and the LoRA dropout inside the same
+        module keep their mode -- and restored afterwards.
+        """
+        saved = []
+        for module in self._attention_modules():
+            saved.append((module, module.training))
+            for child_name in ("attn_dropout", "attention_dropout"):
+                child = getattr(module, child_name, None)
+                if isinstance(child, nn.Dropout):
+                    saved.append((child, child.training))
+        try:
+            for module, _ in saved:
+                module.training = False
+            yield
+        finally:
+            for module, mode in saved:
+                module.training = mode
+
     def language_loss(
         self,
         input_ids: torch.Tensor,
         attention_mask: torch.Tensor | None = None,
         chunk_size: int = 1024,
+        attn_dropout: bool | None = None,
     ) -> torch.Tensor:
         """Mean next-token cross-entropy of ``input_ids`` ``[B, T]`` under the LM.
 
@@ -414,8 +486,15 @@ class LanguageBackbone(nn.Module):
         embedding, positions and head. Logits are made ``chunk_size`` tokens at a
         time inside activation checkpointing, so the ``[B*T, vocab]`` logits are never
         stored for backward (they are recomputed chunk by chunk).
+
+        ``attn_dropout`` (default: :attr:`language_attn_dropout`) ``False`` runs this
+        batch without attention dropout even in train mode; other dropouts follow the
+        module's mode. In eval mode it changes nothing.
         """
-        hidden = self.decoder(input_ids=input_ids, attention_mask=attention_mask, use_cache=False).last_hidden_state
+        keep = self.language_attn_dropout if attn_dropout is None else attn_dropout
+        with contextlib.nullcontext() if keep else self._attention_dropout_off():
+            out = self.decoder(input_ids=input_ids, attention_mask=attention_mask, use_cache=False)
+        hidden = out.last_hidden_state
         hidden = hidden[:, :-1].reshape(-1, hidden.shape[-1])
         labels = input_ids[:, 1:].reshape(-1)
         if attention_mask is not None:
@@ -534,6 +613,8 @@ def load_backbone(
     gguf_file: str | None = None,
     attn_implementation: str = "sdpa",
     seed: int | None = None,
+    gguf_cache: bool = True,
+    language_attn_dropout: bool = True,
 ) -> LanguageBackbone:
     """Load a causal LM as a LaMo backbone (see :class:`BackboneConfig`)."""
     cfg = name if isinstance(name, BackboneConfig) else BackboneConfig(
@@ -543,6 +624,8 @@ def load_backbone(
         gguf_file=gguf_file,
         attn_implementation=attn_implementation,
         seed=seed,
+        gguf_cache=gguf_cache,
+        language_attn_dropout=language_attn_dropout,
     )
     if not isinstance(cfg.name, str) or not cfg.name:
         raise ValueError("Backbone name must be a non-empty string.")
@@ -552,10 +635,16 @@ def load_backbone(
         # A path-like name that does not exist: say so rather than asking the hub.
         if Path(cfg.name).is_absolute() or cfg.name.startswith("."):
             raise FileNotFoundError(f"Backbone directory {cfg.name!r} does not exist.")
+    gguf_path = _cached_gguf_source(cfg)
+    lm = _load_truncated(cfg) if gguf_path is None else _load_gguf_cached(cfg, gguf_path)
+    return LanguageBackbone(lm, cfg)
+
+
+def _load_truncated(cfg: BackboneConfig) -> nn.Module:
     lm = _load_causal_lm(cfg)
     if cfg.n_layers is not None:
         _truncate_blocks(lm, cfg.n_layers, cfg.name)
-    return LanguageBackbone(lm, cfg)
+    return lm
 
 
 def _truncate_blocks(lm: nn.Module, n_layers: int, name: str) -> None:
@@ -569,3 +658,164 @@ def _truncate_blocks(lm: nn.Module, n_layers: int, name: str) -> None:
     layer_types = getattr(lm.config, "layer_types", None)
     if layer_types is not None:
         lm.config.layer_types = list(layer_types)[:n_layers]
+
+
+# ---------------------------------------------------------------------- GGUF weight cache
+_GGUF_CACHE_FORMAT = 1
+
+
+class _CacheInvalid(Exception):
+    """A cache file that cannot be used (the message says why); it is rebuilt."""
+
+
+def _cache_root() -> Path:
+    """``$TORCHRL_LAMO_CACHE`` or ``~/.cache/torchrl_lamo`` (the same root as the datasets' cache)."""
+    root = os.environ.get("TORCHRL_LAMO_CACHE")
+    return Path(root) if root else Path.home() / ".cache" / "torchrl_lamo"
+
+
+def _cached_gguf_source(cfg: BackboneConfig) -> Path | None:
+    """The local GGUF file ``cfg`` loads pre-trained weights from, when the cache applies."""
+    if not (cfg.pretrained and cfg.gguf_cache) or cfg.name in _RANDOM_ONLY:
+        return None
+    source, gguf_file = _resolve_source(cfg)
+    if gguf_file is None:
+        return None
+    path = Path(source).expanduser() / gguf_file
+    return path if path.is_file() else None
+
+
+def _version(dist: str) -> str:
+    try:
+        return importlib.metadata.version(dist)
+    except importlib.metadata.PackageNotFoundError:
+        return "none"
+
+
+def _gguf_cache_path(gguf_path: Path, n_layers: int | None) -> tuple[Path, str]:
+    """Where the dequantised weights of ``gguf_path`` (first ``n_layers`` blocks) are cached.
+
+    The key is the SHA-256 of the GGUF file's whole content (~0.1 s per 100 MB, cheap next
+    to dequantising it), ``n_layers``, the cache format and the ``transformers`` and
+    ``gguf`` versions that did the dequantisation: a changed file, a different truncation
+    or an upgrade gives a new cache file, never a stale one. Returns ``(path, key_json)``.
+    """
+    with open(gguf_path, "rb") as f:
+        content = hashlib.file_digest(f, "sha256").hexdigest()
+    key = json.dumps(
+        {
+            "format": _GGUF_CACHE_FORMAT,
+            "gguf_sha256": content,
+            "n_layers": n_layers,
+            "dtype": "float32",
+            "transformers": _version("transformers"),
+            "gguf": _version("gguf"),
+        },
+        sort_keys=True,
+    )
+    tag = hashlib.sha256(key.encode()).hexdigest()[:16]
+    layers = "all" if n_layers is None else str(n_layers)
+    return _cache_root() / "backbones" / f"{gguf_path.stem}-{layers}l-{tag}.safetensors", key
+
+
+def _load_gguf_cached(cfg: BackboneConfig, gguf_path: Path) -> nn.Module:
+    path, key = _gguf_cache_path(gguf_path, cfg.n_layers)
+    if path.exists():
+        try:
+            return _read_gguf_cache(path, key, cfg)
+        except _CacheInvalid as err:
+            warnings.warn(f"Backbone cache {path} is unusable ({err}); rebuilding it from {gguf_path}.", stacklevel=3)
+    lm = _load_truncated(cfg)
+    try:
+        _write_gguf_cache(lm, path, key, gguf_path.name)
+    except OSError as err:
+        warnings.warn(f"Could not write the backbone cache {path} ({err}); the GGUF file is read on every load.",
+                      stacklevel=3)
+    return lm
+
+
+def _tensor_digest(tensors: dict[str, torch.Tensor]) -> str:
+    """SHA-256 over every tensor's name, dtype, shape and bytes, in name order."""
+    h = hashlib.sha256()
+    for name in sorted(tensors):
+        t = tensors[name].detach().to("cpu").contiguous()
+        h.update(json.dumps([name, str(t.dtype), list(t.shape)]).encode())
+        h.update(t.reshape(-1).view(torch.uint8).numpy())
+    return h.hexdigest()
+
+
+def _write_gguf_cache(lm: nn.Module, path: Path, key: str, source_name: str) -> None:
+    """One safetensors file: the kept weights (a tied weight stored once), the config as
+    JSON, the key and a SHA-256 of the tensors; written atomically (no extra copy of the
+    weights is made beyond safetensors' own)."""
+    from safetensors.torch import save_file
+
+    tensors, aliases, seen, storages = {}, {}, {}, set()
+    for name, t in lm.state_dict().items():
+        t = t.detach().to("cpu")
+        ident = (t.untyped_storage().data_ptr(), t.storage_offset(), tuple(t.shape), t.stride())
+        if ident in seen:
+            aliases[name] = seen[ident]  # a tied weight (lm_head = embed_tokens)
+            continue
+        seen[ident] = name
+        shares = t.untyped_storage().data_ptr() in storages
+        storages.add(t.untyped_storage().data_ptr())
+        tensors[name] = t.clone() if shares or not t.is_contiguous() else t
+    metadata = {
+        "key": key,
+        "source": source_name,
+        "config": lm.config.to_json_string(use_diff=False),
+        "aliases": json.dumps(aliases, sort_keys=True),
+        "tensors_sha256": _tensor_digest(tensors),
+    }
+    with atomic_path(path, suffix=".safetensors") as tmp:
+        save_file(tensors, tmp, metadata=metadata)
+
+
+def _read_gguf_cache(path: Path, key: str, cfg: BackboneConfig) -> nn.Module:
+    """The model from a cache file; :class:`_CacheInvalid` if the file is damaged (bad
+    header, truncated, any changed byte of the tensors) or is not the one asked for.
+    Nothing is unpickled: safetensors data and JSON only."""
+    from safetensors import SafetensorError, safe_open
+    from transformers import AutoModelForCausalLM
+    from transformers.models.auto.configuration_auto import CONFIG_MAPPING
+
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            meta = f.metadata() or {}
+            tensors = {name: f.get_tensor(name) for name in f.keys()}
+    except (SafetensorError, OSError, ValueError) as err:
+        raise _CacheInvalid(f"unreadable: {type(err).__name__}: {err}") from None
+    if meta.get("key") != key:
+        raise _CacheInvalid("written for another GGUF file, n_layers or library version")
+    if meta.get("tensors_sha256") != _tensor_digest(tensors):
+        raise _CacheInvalid("checksum mismatch")
+    try:
+        config_dict = json.loads(meta["config"])
+        aliases = json.loads(meta["aliases"])
+        config = CONFIG_MAPPING[config_dict["model_type"]].from_dict(config_dict)
+    except (KeyError, ValueError, TypeError) as err:
+        raise _CacheInvalid(f"unreadable metadata: {type(err).__name__}: {err}") from None
+    with _no_init_weights():  # every weight is overwritten below
+        lm = AutoModelForCausalLM.from_config(config, attn_implementation=cfg.attn_implementation, dtype=torch.float32)
+    missing, unexpected = lm.load_state_dict(tensors, strict=False)
+    if unexpected or set(missing) - set(aliases):
+        raise _CacheInvalid(f"does not match the model: missing {sorted(set(missing) - set(aliases))[:3]}, "
+                            f"unexpected {sorted(unexpected)[:3]}")
+    lm.tie_weights()  # skipped by _no_init_weights; ties lm_head to the loaded embedding
+    state = lm.state_dict()
+    untied = [a for a, src in aliases.items() if state[a].data_ptr() != state[src].data_ptr()]
+    if untied:
+        raise RuntimeError(f"{type(lm).__name__} from {path} did not tie {untied} as the GGUF-loaded model does.")
+    return lm.eval()  # as from_pretrained returns it
+
+
+@contextlib.contextmanager
+def _no_init_weights():
+    try:
+        from transformers.initialization import no_init_weights
+    except ImportError:  # older transformers: initialise, then overwrite
+        yield
+        return
+    with no_init_weights():
+        yield

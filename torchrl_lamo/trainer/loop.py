@@ -45,6 +45,7 @@ class TrainState:
     eval_time_s: float = 0.0
     evals: list = dataclasses.field(default_factory=list)
     train_log: list = dataclasses.field(default_factory=list)
+    extra_evals: list = dataclasses.field(default_factory=list)
 
 
 class GeneratorState:
@@ -77,6 +78,9 @@ class OfflineTrainer:
         steps, eval_every, batch_size, grad_clip, checkpoint_every, log_every: the schedule.
         score_window: fraction of the final steps the paper score averages.
         stop_after: stop with a checkpoint after that many steps in this invocation.
+        extra_evaluate: ``extra_evaluate() -> {name: value}``, run after each evaluation round
+            (e.g. the held-out language CE); kept in ``results["extra_evals"]``, logged as
+            ``eval/<name>`` and plotted.
         logger: a torchrl ``Logger`` (or ``None``).
         autocast_dtype: dtype of ``torch.autocast`` around the loss (``None``: fp32).
         device: the device of the model.
@@ -98,8 +102,10 @@ class OfflineTrainer:
                  trainable_state: Callable[[], dict] | None = None,
                  load_trainable_state: Callable[[dict], None] | None = None,
                  resume: bool = False, progress: bool = True, name: str = "run", compile: bool = False,
-                 compile_mode: str = "default", compile_backend: str = "inductor"):
+                 compile_mode: str = "default", compile_backend: str = "inductor",
+                 extra_evaluate: Callable[[], dict[str, float]] | None = None):
         self.run, self.model, self.optimizer, self.scheduler = run, model, optimizer, scheduler
+        self.extra_evaluate = extra_evaluate
         self.evaluate_fn, self.header = evaluate, header
         self.total_steps, self.eval_every, self.batch_size = int(steps), int(eval_every), int(batch_size)
         self.grad_clip, self.log_every, self.score_window = grad_clip, int(log_every), float(score_window)
@@ -227,6 +233,7 @@ class OfflineTrainer:
                             "first_eval_round_s": self.first_eval_s},
             },
             "train_log": st.train_log,
+            "extra_evals": st.extra_evals,
         }
 
     def finish(self) -> dict:
@@ -254,12 +261,16 @@ class OfflineTrainer:
         self._phase = "eval"
         t0 = time.perf_counter()
         rows = self.evaluate_fn(st.step // self.eval_every)
+        extra = self.extra_evaluate() if self.extra_evaluate is not None else None
         self._phase = "between"
         dt = time.perf_counter() - t0
         st.eval_time_s += dt
         if self.first_eval_s is None:
             self.first_eval_s = dt
         st.evals.extend({"step": st.step, **r} for r in rows)  # only once the whole round is done
+        if extra is not None:
+            st.extra_evals.append({"step": st.step, **{k: float(v) for k, v in extra.items()}})
+            self._log_scalars(extra, st.step, prefix="eval/")
         self.last_score = max(r["normalized_score"] for r in rows)
         for r in rows:
             self._log_scalars({f"target_{r['target_return']:g}": r["normalized_score"]}, st.step, prefix="eval/")

@@ -36,7 +36,9 @@ def plot_curve(results: dict, path: str | os.PathLike) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4))
+    extra = results.get("extra_evals") or []
+    fig, axes = plt.subplots(1, 3 if extra else 2, figsize=(16 if extra else 11, 4))
+    ax1, ax2 = axes[0], axes[1]
     evals = results.get("evals", [])
     for tgt in sorted({e["target_return"] for e in evals}):
         rows = sorted((e for e in evals if e["target_return"] == tgt), key=lambda e: e["step"])
@@ -66,6 +68,15 @@ def plot_curve(results: dict, path: str | os.PathLike) -> None:
     ax2.set_ylabel("loss")
     ax2.set_title("training losses")
     ax2.grid(alpha=0.3)
+    if extra:  # e.g. the held-out language CE: does the LM keep its language ability?
+        ax3 = axes[2]
+        for key in sorted({k for row in extra for k in row if k != "step"}):
+            rows = [r for r in extra if key in r]
+            ax3.plot([r["step"] for r in rows], [r[key] for r in rows], marker="o", label=key)
+        ax3.set_xlabel("training step")
+        ax3.set_title("language ability (held-out corpus)")
+        ax3.legend(fontsize=8)
+        ax3.grid(alpha=0.3)
     fig.tight_layout()
     try:
         with atomic_path(path, suffix=".png") as tmp:
