@@ -44,6 +44,7 @@ from torch import nn
 from torch.utils.checkpoint import checkpoint
 
 from .._utils.io import atomic_path
+from .._utils.paths import cache_root
 
 __all__ = [
     "BackboneConfig",
@@ -668,12 +669,6 @@ class _CacheInvalid(Exception):
     """A cache file that cannot be used (the message says why); it is rebuilt."""
 
 
-def _cache_root() -> Path:
-    """``$TORCHRL_LAMO_CACHE`` or ``~/.cache/torchrl_lamo`` (the same root as the datasets' cache)."""
-    root = os.environ.get("TORCHRL_LAMO_CACHE")
-    return Path(root) if root else Path.home() / ".cache" / "torchrl_lamo"
-
-
 def _cached_gguf_source(cfg: BackboneConfig) -> Path | None:
     """The local GGUF file ``cfg`` loads pre-trained weights from, when the cache applies."""
     if not (cfg.pretrained and cfg.gguf_cache) or cfg.name in _RANDOM_ONLY:
@@ -715,7 +710,7 @@ def _gguf_cache_path(gguf_path: Path, n_layers: int | None) -> tuple[Path, str]:
     )
     tag = hashlib.sha256(key.encode()).hexdigest()[:16]
     layers = "all" if n_layers is None else str(n_layers)
-    return _cache_root() / "backbones" / f"{gguf_path.stem}-{layers}l-{tag}.safetensors", key
+    return cache_root() / "backbones" / f"{gguf_path.stem}-{layers}l-{tag}.safetensors", key
 
 
 def _load_gguf_cached(cfg: BackboneConfig, gguf_path: Path) -> nn.Module:
