@@ -122,7 +122,7 @@ def test_ratio_out_of_range(ratio):
 
 
 def test_unknown_and_missing_names(roots):
-    with pytest.raises(ValueError, match="known datasets: halfcheetah-medium, hopper-medium, walker2d-medium"):
+    with pytest.raises(ValueError, match="known datasets: halfcheetah-medium, hopper-medium, reacher2d-medium, walker2d-medium"):
         resolve_dataset("ant-medium", allow_download=False)
     with pytest.raises(DatasetNotFoundError, match="python -m torchrl_lamo.datasets generate walker2d-medium"):
         LaMoReplayBuffer("walker2d-medium", allow_download=False)
@@ -220,6 +220,8 @@ def test_committed_policies_load_and_act_like_trained_policies():
     from torchrl_lamo.envs import TASKS
 
     for name, task in TASKS.items():
+        if task.suite != "d4rl":  # reacher2d (returns 0..100): tests/test_reacher2d.py
+            continue
         st, card_path = policy_path(name)
         assert st.exists() and card_path.exists(), f"missing committed policy for {name}"
         card = json.loads(card_path.read_text())

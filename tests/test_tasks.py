@@ -15,7 +15,7 @@ def test_registry_values():
     assert h.target_returns == (3600, 2600, 2200, 1800)
     assert c.target_returns == (12000, 8000, 6000, 4500)
     assert w.target_returns == (5000, 4000, 3000, 2500)
-    for t in TASKS.values():
+    for t in (t for t in TASKS.values() if t.suite == "d4rl"):  # reacher2d: tests/test_reacher2d.py
         assert t.return_scale == 1000 and t.max_ep_len == 1000
         assert t.minari_remote_id == f"mujoco/{t.name}/medium-v0"
         gym.spec(t.env_id)  # a registered gymnasium id
@@ -30,8 +30,8 @@ def test_normalized_score_percent():
 
 def test_names_and_errors():
     assert get_task("hopper-medium") is get_task("hopper") is get_task("Hopper-v5")
-    assert known_datasets() == ["halfcheetah-medium", "hopper-medium", "walker2d-medium"]
-    with pytest.raises(ValueError, match="halfcheetah.*hopper.*walker2d"):
+    assert known_datasets() == ["halfcheetah-medium", "hopper-medium", "reacher2d-medium", "walker2d-medium"]
+    with pytest.raises(ValueError, match="halfcheetah.*hopper.*reacher2d.*walker2d"):
         get_task("ant-expert")
     with pytest.raises(dataclasses.FrozenInstanceError):
         get_task("hopper").return_scale = 1.0

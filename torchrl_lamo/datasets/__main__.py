@@ -17,7 +17,7 @@ def main(argv=None) -> int:
     sub = parser.add_subparsers(dest="cmd", required=True)
 
     g = sub.add_parser("generate", help="generate a medium dataset from the committed behaviour policy")
-    g.add_argument("name", help="hopper-medium, halfcheetah-medium or walker2d-medium")
+    g.add_argument("name", help="hopper-medium, halfcheetah-medium, walker2d-medium or reacher2d-medium")
     g.add_argument("--transitions", type=int, default=1_000_000,
                    help="minimum transitions (whole episodes); any size other than 1,000,000 (or a --seed other "
                         "than 0) is written under its own id, torchrl_lamo/<task>/medium-<N>-seed<S>-v0, never "
@@ -30,7 +30,7 @@ def main(argv=None) -> int:
                    help="step the envs in worker processes (gymnasium AsyncVectorEnv); the data are the same")
 
     t = sub.add_parser("train-policy", help="train (or resume) a SAC behaviour policy to D4RL-medium level")
-    t.add_argument("task", help="hopper, halfcheetah or walker2d")
+    t.add_argument("task", help="hopper, halfcheetah, walker2d or reacher2d")
     t.add_argument("--steps", type=int, default=1_000_000, help="max environment steps")
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--workdir", default=None, help="checkpoint/log folder (default runs/behavior/<task>)")

@@ -2,7 +2,9 @@
 
 D4RL made its "medium" MuJoCo datasets by training SAC and stopping it early, at
 about a third of expert performance, then rolling that policy out for 1M steps.
-This module does the same on the gymnasium ``-v5`` environments:
+This module does the same on the gymnasium ``-v5`` environments, and on the package's own
+sparse-reward ``torchrl_lamo/Reacher2d-v0`` (registered by importing :mod:`torchrl_lamo.envs`;
+its band is a return of 30..42 of 100, a normalised score of about 36):
 
 * environment: :class:`torchrl.envs.GymEnv` + ``DoubleToFloat``;
 * actor: an MLP -> ``NormalParamExtractor`` -> :class:`~torchrl.modules.ProbabilisticActor`

@@ -7,7 +7,8 @@ whole batch of observations at once (one forward pass per step), sampling
 ``tanh(loc + scale * eps)`` exactly as during SAC training, like D4RL's medium
 data. Whole episodes are collected until at least ``N`` transitions are stored
 (episodes that are still running when the budget is reached are dropped, so
-every episode ends with a real termination or the 1000-step time limit).
+every episode ends with a real termination or the task's time limit: 1000 steps for the
+MuJoCo ``-v5`` tasks, 100 for ``torchrl_lamo/Reacher2d-v0``).
 
 The dataset is written with ``minari.create_dataset_from_buffers`` (HDF5,
 D4RL reference scores, eval env spec) into a temporary Minari root next to the
@@ -159,7 +160,7 @@ def generate_dataset(
     """Generate the dataset ``name`` and return its Minari dataset directory.
 
     Args:
-        name: ``"hopper-medium"``, ``"halfcheetah-medium"`` or ``"walker2d-medium"``.
+        name: ``"hopper-medium"``, ``"halfcheetah-medium"``, ``"walker2d-medium"`` or ``"reacher2d-medium"``.
         transitions: minimum number of transitions (whole episodes are kept).
         seed: seed of the episode resets and of the action noise.
         out: Minari datasets root to write into (default ``$MINARI_DATASETS_PATH``

@@ -28,7 +28,8 @@ Every load (fresh or from the cache) is checked once, vectorised, by :func:`chec
 observations, actions and rewards must be finite and within :data:`VALUE_LIMITS`
 (``|observation| <= 1e6``, ``|action| <= 1e6``, ``|reward| <= 1e6``). Real MuJoCo ``-v5``
 data is orders of magnitude inside these limits (Hopper/Walker2d velocities are clipped to
-±10, HalfCheetah's stay below ~50, actions lie in [-1, 1], rewards per step below ~15); a
+±10, HalfCheetah's stay below ~50, actions lie in [-1, 1], rewards per step below ~15; Reacher2d's
+observations stay within ~2.1 and its rewards are 0 or 1); a
 value beyond them is a damaged or wrongly written file, and the
 :class:`~torchrl_lamo.datasets.errors.InvalidDataError` names the dataset, the episode and
 the field. Unreadable files raise :class:`DatasetCorruptError` naming the file and the fix;

@@ -105,7 +105,7 @@ def parse_generated_dataset_id(dataset_id: str) -> tuple[Task, int, int] | None:
     return task, n, int(m["seed"])
 
 
-def remote_dataset_id(task: Task | str) -> str:
+def remote_dataset_id(task: Task | str) -> str | None:
     return _task(task).minari_remote_id
 
 
@@ -134,7 +134,7 @@ def _task_from_metadata(path: Path) -> Task | None:
     for cand in (env_id, did.split("/")[1] if did.count("/") >= 2 else None):
         if cand and isinstance(cand, str):
             try:
-                return get_task(cand.split("-v")[0] if cand.lower().endswith("-v5") else cand)
+                return get_task(cand)  # a task name or a gymnasium id, namespaced ids included
             except ValueError:
                 continue
     return None
@@ -202,11 +202,16 @@ def resolve_dataset(name: str | os.PathLike, allow_download: bool = True) -> Res
             ["known dataset names", str(p.resolve())],
         ) from None
     searched = []
-    for did, source in ((remote_dataset_id(task), "local"), (generated_dataset_id(task), "generated")):
+    remote = remote_dataset_id(task)  # None for a task outside D4RL (Reacher2d): no remote dataset
+    for did, source in ((remote, "local"), (generated_dataset_id(task), "generated")):
+        if did is None:
+            continue
         if _is_minari_dir(root / did):
             return ResolvedDataset(root / did, did, task, source)
         searched.append(str(root / did))
-    if allow_download:
+    if remote is None:
+        searched.append(f"Minari remote (none: {task.name} is not a D4RL task, its data are generated here)")
+    elif allow_download:
         if _try_download(remote_dataset_id(task)):
             did = remote_dataset_id(task)
             return ResolvedDataset(root / did, did, task, "remote")

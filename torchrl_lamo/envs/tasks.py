@@ -56,6 +56,9 @@ class Task:
         target_returns: the paper's evaluation target returns (raw, unscaled).
         medium_band: return band of a D4RL-"medium" behaviour policy (low, high).
         paper: the paper's hyperparameters for this task.
+        suite: ``"d4rl"`` (a D4RL MuJoCo task, with a Minari remote "medium" dataset) or
+            ``"lamo"`` (a task of the LaMo paper outside D4RL: no remote dataset).
+        sparse_reward: the reward is a 0/1 success signal (Reacher2d).
     """
 
     name: str
@@ -67,6 +70,8 @@ class Task:
     target_returns: tuple[float, ...] = ()
     medium_band: tuple[float, float] = (0.0, 0.0)
     paper: PaperHyperparameters = PaperHyperparameters()
+    suite: str = "d4rl"
+    sparse_reward: bool = False
 
     def normalized_score(self, ret):
         """D4RL normalised score in percent: ``100 * (R - random) / (expert - random)``.
@@ -80,9 +85,10 @@ class Task:
         return (f"{self.name}-medium",)
 
     @property
-    def minari_remote_id(self) -> str:
-        """Id of the Minari remote "medium" dataset (``mujoco/hopper/medium-v0``)."""
-        return f"mujoco/{self.name}/medium-v0"
+    def minari_remote_id(self) -> str | None:
+        """Id of the Minari remote "medium" dataset (``mujoco/hopper/medium-v0``); ``None`` for a
+        task outside D4RL (its data are generated here)."""
+        return f"mujoco/{self.name}/medium-v0" if self.suite == "d4rl" else None
 
 
 TASKS: dict[str, Task] = {
@@ -112,6 +118,23 @@ TASKS: dict[str, Task] = {
         # The paper's task table: Walker2d is the MuJoCo task with weight decay 1e-4.
         paper=PaperHyperparameters(weight_decay=1e-4),
     ),
+    # The LaMo paper's own sparse-reward task (not in D4RL): torchrl_lamo.envs.reacher2d.
+    # Return = steps with the fingertip within 0.1 (L1) of the target, 0..100; normalised
+    # with random 0 and expert 100 as in the paper. "medium" ~ a normalised score of 36.
+    "reacher2d": Task(
+        name="reacher2d",
+        env_id="torchrl_lamo/Reacher2d-v0",
+        ref_min_score=0.0,
+        ref_max_score=100.0,
+        return_scale=10.0,
+        max_ep_len=100,
+        target_returns=(76.0, 40.0),
+        medium_band=(30.0, 42.0),
+        # the paper reports the mean over the last 12.5K of its 37.5K steps
+        paper=PaperHyperparameters(lr=1e-4, weight_decay=1e-4, context_len=5, steps=37_500, score_window=1 / 3),
+        suite="lamo",
+        sparse_reward=True,
+    ),
 }
 
 
@@ -126,7 +149,8 @@ def known_datasets() -> list[str]:
 def get_task(name: str) -> Task:
     """Return the :class:`Task` for a task name, a dataset name or a gymnasium id.
 
-    Accepts ``"hopper"``, ``"hopper-medium"``, ``"Hopper-v5"`` (case-insensitive).
+    Accepts ``"hopper"``, ``"hopper-medium"``, ``"Hopper-v5"`` (case-insensitive); a namespaced
+    id also without its namespace (``"torchrl_lamo/Reacher2d-v0"`` or ``"Reacher2d-v0"``).
 
     Raises:
         ValueError: for an unknown name; the message lists the known names.
@@ -137,7 +161,8 @@ def get_task(name: str) -> Task:
     if key in TASKS:
         return TASKS[key]
     for task in TASKS.values():
-        if key in task.dataset_names or key == task.env_id.lower():
+        env_id = task.env_id.lower()
+        if key in task.dataset_names or key in (env_id, env_id.rsplit("/", 1)[-1]):
             return task
     raise ValueError(
         f"unknown task or dataset {name!r}; known tasks: {', '.join(known_tasks())}; "
