@@ -45,6 +45,7 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
+from .._utils.paths import cache_root
 from .._utils.io import atomic_write_json
 from ._staging import move_into_place, remove_stale_staging, staging_dir
 from .errors import DatasetCorruptError, InvalidDataError, read_json, reason
@@ -57,11 +58,6 @@ _LOADER_VERSION = 2  # 2: complete.json records every file's size
 
 VALUE_LIMITS = {"observation": 1e6, "action": 1e6, "reward": 1e6}
 """Largest magnitude accepted per field (see the module docstring)."""
-
-
-def cache_root() -> Path:
-    root = os.environ.get("TORCHRL_LAMO_CACHE")
-    return Path(root) if root else Path.home() / ".cache" / "torchrl_lamo"
 
 
 def _regenerate_hint(resolved: ResolvedDataset) -> str:
