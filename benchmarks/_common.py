@@ -498,11 +498,9 @@ class RSSMonitor:
 
 # --------------------------------------------------------------------------- output
 def write_json(path: Path, obj) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=2, default=_jsonable))
-    os.replace(tmp, path)
+    from torchrl_lamo._utils.io import atomic_write_bytes
+
+    atomic_write_bytes(path, json.dumps(obj, indent=2, default=_jsonable).encode())
 
 
 def _jsonable(o):

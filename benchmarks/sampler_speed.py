@@ -10,7 +10,6 @@ locally, the real ``hopper-medium`` dataset (or ``--dataset NAME``). Writes
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import statistics
@@ -20,6 +19,7 @@ from pathlib import Path
 import torch
 from tensordict import TensorDict
 
+from torchrl_lamo._utils.io import atomic_write_json
 from torchrl_lamo.datasets import LaMoReplayBuffer
 
 
@@ -90,10 +90,7 @@ def main():
         "note": "the other core may be busy (SAC training ran alongside when these figures were taken)",
     }
     out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.name + ".tmp")
-    tmp.write_text(json.dumps(result, indent=2))
-    os.replace(tmp, out)
+    atomic_write_json(out, result)
     print(f"wrote {out}")
 
 

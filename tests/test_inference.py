@@ -120,3 +120,29 @@ def test_wrapper_bad_inputs(actor):
     w = LaMoInferenceWrapper(actor, context_len=2, target_return=1.0, return_scale=1.0)
     with pytest.raises(ValueError, match="both"):
         w.env_transforms(obs_loc=torch.zeros(11))
+
+
+@pytest.mark.parametrize("bad", [float("nan"), float("inf"), 1e30])
+def test_a_diverged_env_cannot_spoil_the_other_rows(actor, bad):
+    """A finished env still stepped in the batch can diverge (inf/NaN observations); the wrapper
+    clamps what the actor sees, so the other rows' actions are those of a batch without it
+    (in bf16 autocast where the CPU has it: non-finite rows were seen to spread there)."""
+    from torchrl_lamo._utils.precision import resolve_precision
+
+    wrapper = LaMoInferenceWrapper(actor, context_len=K, target_return=3600.0, return_scale=1000.0)
+    ctx = wrapper.context_spec().expand(3).zero()
+    td = TensorDict(observation=torch.randn(3, 11), episode_reward=torch.zeros(3, 1),
+                    step_count=torch.zeros(3, 1, dtype=torch.int64), batch_size=[3])
+    td.update(ctx)
+    sane = td.clone()
+    td["observation"][1] = bad
+    try:
+        dtype = resolve_precision("bf16", torch.device("cpu"))
+    except ValueError:
+        dtype = None
+    with torch.autocast("cpu", dtype=dtype or torch.bfloat16, enabled=dtype is not None):
+        out, ref = wrapper(td.clone()), wrapper(sane.clone())
+    seen = out["next", "lamo_context", "observation"][1, -1]
+    assert torch.isfinite(seen).all() and seen.abs().max() <= wrapper.observation_clip
+    torch.testing.assert_close(out["action"][[0, 2]], ref["action"][[0, 2]])
+    assert torch.isfinite(out["action"]).all()

@@ -33,7 +33,6 @@ from __future__ import annotations
 
 import csv
 import os
-import platform
 import signal
 import time
 from pathlib import Path

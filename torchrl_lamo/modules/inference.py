@@ -75,6 +75,7 @@ class LaMoInferenceWrapper(TensorDictModuleBase):
         action_pred_key: NestedKey = "action_pred",
         discrete: bool | None = None,
         one_hot: bool = True,
+        observation_clip: float | None = 1e4,
     ):
         super().__init__()
         if context_len < 1:
@@ -91,6 +92,7 @@ class LaMoInferenceWrapper(TensorDictModuleBase):
         self.action_pred_key = action_pred_key
         self.discrete = bool(discrete if discrete is not None else getattr(cfg, "action_space", "") == "discrete")
         self.one_hot = bool(one_hot)
+        self.observation_clip = None if observation_clip is None else float(observation_clip)
         self.context_len = int(context_len)
         self.return_scale = float(return_scale)
         self.set_target_return(target_return)
@@ -175,6 +177,9 @@ class LaMoInferenceWrapper(TensorDictModuleBase):
         rtg = (target - ep_reward) / self.return_scale
 
         nb = len(ctx.batch_size)
+        if self.observation_clip is not None and obs.is_floating_point():
+            c = self.observation_clip
+            obs = torch.nan_to_num(obs, nan=0.0, posinf=c, neginf=-c).clamp(-c, c)
         new_ctx = TensorDict(
             observation=_push(ctx.get("observation"), obs, nb),
             action=_push(ctx.get("action"), torch.zeros((*batch_shape, *(() if self.discrete else (self.act_dim,))),

@@ -161,7 +161,7 @@ class RunDir:
         from safetensors import safe_open
         from safetensors.torch import load_file
 
-        fix = (f"move the folder aside and start again with --out (or --overwrite to restart in place)")
+        fix = ("move the folder aside and start again with --out (or --overwrite to restart in place)")
         state_path, weights_path = self.path / STATE, self.path / WEIGHTS
         try:
             state = torch.load(state_path, weights_only=True, map_location="cpu")

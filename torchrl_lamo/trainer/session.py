@@ -5,7 +5,6 @@ loss and its loop body."""
 
 from __future__ import annotations
 
-import os
 import time
 from typing import Any
 
