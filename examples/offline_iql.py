@@ -22,42 +22,29 @@ import os
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 from dataclasses import dataclass, field  # noqa: E402
-from typing import Literal  # noqa: E402
 
 from torchrl_lamo._utils.runtime import cuda_present  # noqa: E402
-from torchrl_lamo.trainer.config import BaseConfig, UsageError, cli, parse_config  # noqa: E402
+from torchrl_lamo.trainer.config import UsageError, cli, parse_config  # noqa: E402
+from torchrl_lamo.trainer.value_based import ValueBasedConfig, evaluation_policy, mlp, param_counts, params_of  # noqa: E402
 
 
 @dataclass
-class Config(BaseConfig):
+class Config(ValueBasedConfig):
     hidden: int = field(default=256, metadata={"help": "MLP width (actor, Q and V)"})
     depth: int = field(default=2, metadata={"help": "hidden layers (actor, Q and V)"})
-    context_len: int = field(default=1, metadata={"help": "kept at 1: the policy sees one state"})
-    batch_size: int = field(default=256, metadata={"help": "transitions per step"})
     lr: float = field(default=3e-4, metadata={"help": "Adam learning rate of the Q and V networks"})
     actor_lr: float = field(default=3e-4, metadata={"help": "Adam learning rate of the actor (cosine-annealed)"})
     actor_cosine: bool = field(default=True, metadata={"help": "cosine-anneal the actor's lr over --steps (CORL)"})
-    weight_decay: float = field(default=0.0, metadata={"help": "unused (Adam without weight decay, as CORL)"})
-    warmup_steps: int = field(default=0, metadata={"help": "unused (no warm-up, as CORL)"})
-    grad_clip: float = field(default=0.0, metadata={"help": "global grad-norm clip (0: off, as CORL)"})
-    precision: Literal["auto", "fp32", "bf16"] = field(default="fp32", metadata={
-        "help": "autocast dtype of the forward passes (default fp32, as CORL)"})
-    discount: float = field(default=0.99, metadata={"help": "gamma"})
     tau: float = field(default=0.005, metadata={"help": "Polyak rate of the target Q (hopper: 0.001)"})
     expectile: float = field(default=0.7, metadata={"help": "IQL's tau: expectile of the value loss"})
     beta: float = field(default=3.0, metadata={"help": "inverse temperature of the advantage weights"})
     normalize_reward: bool = field(default=False, metadata={
         "help": "scale rewards by 1000 / (max - min kept episode return), CORL's normalize_reward (hopper: on)"})
-    loss_function: str = field(default="l2", metadata={"help": "Q regression loss: l2 (CORL), l1 or smooth_l1"})
 
     def validate(self) -> None:
         super().validate()
-        if self.context_len != 1:
-            raise UsageError(f"--context-len {self.context_len}: IQL's policy sees one state; use 1.")
         if not 0.0 < self.expectile < 1.0:
             raise UsageError(f"--expectile {self.expectile}: must be in (0, 1), e.g. 0.7.")
-        if not 0.0 < self.tau <= 1.0 or not 0.0 < self.discount <= 1.0:
-            raise UsageError("--tau and --discount must be in (0, 1].")
         if self.actor_lr <= 0 or self.beta < 0 or self.hidden < 1 or self.depth < 1:
             raise UsageError("--actor-lr, --hidden and --depth must be > 0, --beta >= 0.")
 
@@ -83,24 +70,11 @@ PRESETS = {
 LOSS_KEYS = ("loss_actor", "loss_qvalue", "loss_value")
 
 
-def mlp(d_in: int, d_out: int, hidden: int, depth: int):
-    """``depth`` hidden ReLU layers of ``hidden``; several inputs are concatenated (TorchRL's MLP)."""
-    from torch import nn
-    from torchrl.modules import MLP
-
-    return MLP(in_features=d_in, out_features=d_out, num_cells=[hidden] * depth, activation_class=nn.ReLU)
-
-
-def params_of(loss, prefix: str) -> list:
-    """The loss module's parameters under ``prefix`` (e.g. ``actor_network_params``)."""
-    return [p for name, p in loss.named_parameters() if name.split(".")[0] == prefix]
-
-
 def build(cfg: Config, obs_dim: int, act_dim: int, device="cpu"):
     """``(loss, policy, optimizer, scheduler, target_updater)``: the evaluation ``policy`` writes
     ``action_pred`` from ``observation`` with the loss module's actor parameters."""
     import torch
-    from tensordict.nn import NormalParamExtractor, TensorDictModule, TensorDictSequential
+    from tensordict.nn import NormalParamExtractor, TensorDictModule
     from torch import nn
     from torchrl.modules import ProbabilisticActor, TanhNormal, ValueOperator
     from torchrl.objectives import IQLLoss, SoftUpdate
@@ -128,7 +102,7 @@ def build(cfg: Config, obs_dim: int, act_dim: int, device="cpu"):
                    else constant_lr(optimizer["actor"]))
     scheduler = MultiScheduler({"actor": actor_sched, "qvalue": constant_lr(optimizer["qvalue"]),
                                 "value": constant_lr(optimizer["value"])})
-    policy = TensorDictSequential(actor, TensorDictModule(nn.Identity(), in_keys=["action"], out_keys=["action_pred"]))
+    policy = evaluation_policy(actor)
     return loss, policy, optimizer, scheduler, updater
 
 
@@ -144,9 +118,7 @@ def main(argv=None) -> dict:
     transitions = TransitionSampler(data, cfg.batch_size, cfg.seed, dataset=s.dataset_info["resolved"],
                                     reward_scale=scale, device=device)
     loss, policy, optimizer, scheduler, updater = build(cfg, data.obs_dim, data.act_dim, device)
-    n = {k: sum(p.numel() for p in params_of(loss, f"{k}_network_params")) for k in ("actor", "qvalue", "value")}
-    params = {"total": sum(n.values()), "trainable": sum(n.values()), "backbone_trainable": 0, "backbone_total": 0,
-              "actor": n["actor"], "critic": n["qvalue"] + n["value"]}
+    params = param_counts(loss, "actor", ("qvalue", "value"))
     trainer = s.trainer(policy, optimizer, scheduler, params=params, evaluator=s.evaluator(context_len=1),
                         stateful={"transitions": transitions},
                         extra_header={"baseline": {"reward_scale": scale, "transitions": transitions.num_transitions}},

@@ -23,39 +23,26 @@ import os
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 from dataclasses import dataclass, field  # noqa: E402
-from typing import Literal  # noqa: E402
 
 from torchrl_lamo._utils.runtime import cuda_present  # noqa: E402
-from torchrl_lamo.trainer.config import BaseConfig, UsageError, cli, parse_config  # noqa: E402
+from torchrl_lamo.trainer.config import UsageError, cli, parse_config  # noqa: E402
+from torchrl_lamo.trainer.value_based import ValueBasedConfig, evaluation_policy, mlp, param_counts, params_of  # noqa: E402
 
 
 @dataclass
-class Config(BaseConfig):
+class Config(ValueBasedConfig):
     hidden: int = field(default=256, metadata={"help": "MLP width (actor and Q)"})
     depth: int = field(default=2, metadata={"help": "hidden layers (actor and Q)"})
-    context_len: int = field(default=1, metadata={"help": "kept at 1: the policy sees one state"})
-    batch_size: int = field(default=256, metadata={"help": "transitions per step"})
     lr: float = field(default=3e-4, metadata={"help": "Adam learning rate of the Q networks"})
     actor_lr: float = field(default=3e-4, metadata={"help": "Adam learning rate of the actor"})
-    weight_decay: float = field(default=0.0, metadata={"help": "unused (Adam without weight decay, as CORL)"})
-    warmup_steps: int = field(default=0, metadata={"help": "unused (no warm-up, as CORL)"})
-    grad_clip: float = field(default=0.0, metadata={"help": "global grad-norm clip (0: off, as CORL)"})
-    precision: Literal["auto", "fp32", "bf16"] = field(default="fp32", metadata={
-        "help": "autocast dtype of the forward passes (default fp32, as CORL)"})
-    discount: float = field(default=0.99, metadata={"help": "gamma"})
     tau: float = field(default=0.005, metadata={"help": "Polyak rate of the target actor and Q"})
     alpha: float = field(default=2.5, metadata={"help": "TD3+BC's alpha: weight of the normalised Q term"})
     policy_noise: float = field(default=0.2, metadata={"help": "std of the target-policy smoothing noise"})
     noise_clip: float = field(default=0.5, metadata={"help": "clip of the target-policy smoothing noise"})
     policy_freq: int = field(default=2, metadata={"help": "actor and target updates every N steps"})
-    loss_function: str = field(default="l2", metadata={"help": "Q regression loss: l2 (CORL), l1 or smooth_l1"})
 
     def validate(self) -> None:
         super().validate()
-        if self.context_len != 1:
-            raise UsageError(f"--context-len {self.context_len}: TD3+BC's policy sees one state; use 1.")
-        if not 0.0 < self.tau <= 1.0 or not 0.0 < self.discount <= 1.0:
-            raise UsageError("--tau and --discount must be in (0, 1].")
         if self.actor_lr <= 0 or min(self.alpha, self.policy_noise, self.noise_clip) < 0:
             raise UsageError("--actor-lr must be > 0; --alpha, --policy-noise and --noise-clip >= 0.")
         if self.policy_freq < 1 or self.hidden < 1 or self.depth < 1:
@@ -74,24 +61,11 @@ PRESETS = {
 }
 
 
-def mlp(d_in: int, d_out: int, hidden: int, depth: int):
-    """``depth`` hidden ReLU layers of ``hidden``; several inputs are concatenated (TorchRL's MLP)."""
-    from torch import nn
-    from torchrl.modules import MLP
-
-    return MLP(in_features=d_in, out_features=d_out, num_cells=[hidden] * depth, activation_class=nn.ReLU)
-
-
-def params_of(loss, prefix: str) -> list:
-    """The loss module's parameters under ``prefix`` (e.g. ``actor_network_params``)."""
-    return [p for name, p in loss.named_parameters() if name.split(".")[0] == prefix]
-
-
 def build(cfg: Config, obs_dim: int, act_dim: int, device="cpu"):
     """``(loss, policy, optimizer, scheduler, target_updater)``: the evaluation ``policy`` writes
     ``action_pred`` from ``observation`` with the loss module's actor parameters."""
     import torch
-    from tensordict.nn import TensorDictModule, TensorDictSequential
+    from tensordict.nn import TensorDictModule
     from torch import nn
     from torchrl.data import Bounded
     from torchrl.modules import ValueOperator
@@ -112,7 +86,7 @@ def build(cfg: Config, obs_dim: int, act_dim: int, device="cpu"):
         "qvalue": torch.optim.Adam(params_of(loss, "qvalue_network_params"), lr=cfg.lr),
     })
     scheduler = MultiScheduler({k: constant_lr(o) for k, o in optimizer.optimizers.items()})
-    policy = TensorDictSequential(actor, TensorDictModule(nn.Identity(), in_keys=["action"], out_keys=["action_pred"]))
+    policy = evaluation_policy(actor)
     return loss, policy, optimizer, scheduler, updater
 
 
@@ -126,9 +100,7 @@ def main(argv=None) -> dict:
     data, device = s.data, s.device
     transitions = TransitionSampler(data, cfg.batch_size, cfg.seed, dataset=s.dataset_info["resolved"], device=device)
     loss, policy, optimizer, scheduler, updater = build(cfg, data.obs_dim, data.act_dim, device)
-    n = {k: sum(p.numel() for p in params_of(loss, f"{k}_network_params")) for k in ("actor", "qvalue")}
-    params = {"total": sum(n.values()), "trainable": sum(n.values()), "backbone_trainable": 0, "backbone_total": 0,
-              "actor": n["actor"], "critic": n["qvalue"]}
+    params = param_counts(loss, "actor", ("qvalue",))
     trainer = s.trainer(policy, optimizer, scheduler, params=params, evaluator=s.evaluator(context_len=1),
                         stateful={"transitions": transitions},
                         extra_header={"baseline": {"reward_scale": 1.0, "transitions": transitions.num_transitions}},
