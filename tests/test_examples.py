@@ -312,3 +312,15 @@ def test_heldout_language_ce_is_tracked_and_exact(data_root, lamo, tmp_path):
         assert e["heldout_language_ce"] == pytest.approx(ref, rel=1e-5)
     assert next((tmp_path / "held" / "logs").rglob("heldout_language_ce.csv")).read_text().count("\n") == 2
     assert res["corpus"]["heldout_blocks"] == 3
+
+
+def test_a_run_does_not_depend_on_whether_its_data_existed(lamo, tmp_path, monkeypatch):
+    """Generating a missing dataset draws from the global RNG (the behaviour policy's init); the
+    run that generated it and a later run that finds it must train identically."""
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    monkeypatch.setenv("TORCHRL_LAMO_CACHE", str(tmp_path / "cache"))
+    args = SMOKE + ["--generate-transitions", "300", "--steps", "3", "--eval-every", "3"]
+    first = lamo.main(args + ["--out", str(tmp_path / "a")])
+    again = lamo.main(args + ["--out", str(tmp_path / "b")])
+    assert first["dataset"]["generated_this_run"] and not again["dataset"]["generated_this_run"]
+    assert again["train_log"] == first["train_log"] and again["score"] == first["score"]

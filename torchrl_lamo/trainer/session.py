@@ -51,11 +51,13 @@ class OfflineSession:
         self.run = RunDir(cfg.out, overwrite=cfg.overwrite, resume=bool(cfg.resume))
         if not cfg.resume:
             self.run.write_config(config_to_yaml(cfg))
-        torch.manual_seed(cfg.seed)
         self.data, self.dataset_info = load_offline_data(
             cfg.dataset, self.task, ratio=cfg.ratio, seed=cfg.seed, context_len=cfg.context_len,
             batch_size=cfg.batch_size, generate_transitions=cfg.generate_transitions, data_seed=cfg.data_seed,
             progress=cfg.progress)
+        # Seeded after the data: generating a missing dataset draws from the global RNG (the
+        # behaviour policy's init), and a run must not depend on whether its data existed.
+        torch.manual_seed(cfg.seed)
         print(self.data)
         self.name = f"{out_prefix or algorithm}-{cfg.env}"
         self.logger = make_logger(cfg.logger, self.run.path, self.name)
