@@ -50,3 +50,17 @@ def write_dataset(root, episodes, dataset_id=DATASET_ID):
                 ref_min_score=-20.272305, ref_max_score=3234.3,
             )
     return root / dataset_id
+
+
+def load_example(name: str):
+    """Import ``examples/<name>.py`` as a module (its ``main(argv)`` is the command line's path)."""
+    import importlib.util
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    spec = importlib.util.spec_from_file_location(f"example_{name}", root / "examples" / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod  # dataclasses look their module up while the file executes
+    spec.loader.exec_module(mod)
+    return mod

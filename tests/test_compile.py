@@ -11,7 +11,6 @@ Tolerances: aot_eager runs the same aten kernels as eager, so losses agree to 1e
 (relative) and gradients to 1e-5; the evaluator's episode returns to 1e-4 (relative).
 """
 
-import importlib.util
 import os
 import sys
 import warnings
@@ -23,6 +22,7 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(Path(__file__).parent))
 
+from _tiny_minari import load_example  # noqa: E402
 from torchrl_lamo import LaMoActor, LaMoConfig, LaMoLoss  # noqa: E402
 from torchrl_lamo._utils.compile import compile_info, compile_policy, uncompile_policy  # noqa: E402
 from torchrl_lamo.trainer.config import UsageError  # noqa: E402
@@ -157,34 +157,13 @@ def test_inductor_matches_eager():
 
 
 # ---------------------------------------------------------------------- the script's flags
-def _load(name):
-    spec = importlib.util.spec_from_file_location(f"example_{name}", ROOT / "examples" / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod
-    spec.loader.exec_module(mod)
-    return mod
 
 
 @pytest.fixture(scope="module")
 def lamo():
-    return _load("offline_lamo")
+    return load_example("offline_lamo")
 
 
-@pytest.fixture(scope="module")
-def data_root(tmp_path_factory):
-    from _tiny_minari import rollout_episodes, write_dataset
-
-    root = tmp_path_factory.mktemp("minari")
-    old = {k: os.environ.get(k) for k in ("MINARI_DATASETS_PATH", "TORCHRL_LAMO_CACHE")}
-    write_dataset(root, rollout_episodes(limits=(30, 40, 25, 50, 20, 35), seed=3))
-    os.environ["MINARI_DATASETS_PATH"] = str(root)
-    os.environ["TORCHRL_LAMO_CACHE"] = str(root / "cache")
-    yield root
-    for k, v in old.items():
-        if v is None:
-            os.environ.pop(k, None)
-        else:
-            os.environ[k] = v
 
 
 SMOKE = ["--preset", "smoke", "--threads", "1", "--no-progress", "--lora-dropout", "0"]

@@ -4,9 +4,7 @@ The scripts are imported and their ``main(argv)`` called in-process (same code p
 the command line, without paying the imports again per run).
 """
 
-import importlib.util
 import json
-import os
 import sys
 from pathlib import Path
 
@@ -15,7 +13,7 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(Path(__file__).parent))
-from _tiny_minari import rollout_episodes, write_dataset  # noqa: E402
+from _tiny_minari import load_example  # noqa: E402
 
 from torchrl_lamo.trainer.config import TrainingInterrupted, UsageError  # noqa: E402
 from torchrl_lamo.trainer.loop import OfflineTrainer  # noqa: E402
@@ -25,32 +23,13 @@ from torchrl_lamo.trainer.run_dir import RunDir, RunExistsError  # noqa: E402
 SMOKE = ["--preset", "smoke", "--threads", "1", "--no-progress"]
 
 
-def _load(name):
-    spec = importlib.util.spec_from_file_location(f"example_{name}", ROOT / "examples" / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod  # dataclasses look their module up while the file executes
-    spec.loader.exec_module(mod)
-    return mod
 
 
-@pytest.fixture(scope="module")
-def data_root(tmp_path_factory):
-    root = tmp_path_factory.mktemp("minari")
-    old = {k: os.environ.get(k) for k in ("MINARI_DATASETS_PATH", "TORCHRL_LAMO_CACHE")}
-    write_dataset(root, rollout_episodes(limits=(30, 40, 25, 50, 20, 35), seed=3))
-    os.environ["MINARI_DATASETS_PATH"] = str(root)
-    os.environ["TORCHRL_LAMO_CACHE"] = str(root / "cache")
-    yield root
-    for k, v in old.items():
-        if v is None:
-            os.environ.pop(k, None)
-        else:
-            os.environ[k] = v
 
 
 @pytest.fixture(scope="module")
 def lamo():
-    return _load("offline_lamo")
+    return load_example("offline_lamo")
 
 
 def _check_schema(res, out: Path, algorithm: str):
@@ -107,9 +86,9 @@ def test_lamo_resume_equals_unbroken_run(data_root, lamo, tmp_path):
 
 
 def test_baselines_smoke(data_root, tmp_path):
-    dt = _load("offline_dt").main(SMOKE + ["--out", str(tmp_path / "dt")])
+    dt = load_example("offline_dt").main(SMOKE + ["--out", str(tmp_path / "dt")])
     _check_schema(dt, tmp_path / "dt", "torchrl-dt")
-    bc = _load("offline_bc").main(SMOKE + ["--out", str(tmp_path / "bc")])
+    bc = load_example("offline_bc").main(SMOKE + ["--out", str(tmp_path / "bc")])
     _check_schema(bc, tmp_path / "bc", "bc")
 
 

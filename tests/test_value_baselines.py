@@ -1,8 +1,6 @@
 """The value-based baselines (examples/offline_{iql,cql,td3bc}.py) and their transition sampler,
 on the tiny generated dataset of tests/test_examples.py."""
 
-import importlib.util
-import os
 import sys
 from pathlib import Path
 
@@ -11,34 +9,15 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(Path(__file__).parent))
-from _tiny_minari import rollout_episodes, write_dataset  # noqa: E402
+from _tiny_minari import load_example  # noqa: E402
 from test_examples import _check_schema  # noqa: E402
 
 SMOKE = ["--preset", "smoke", "--threads", "1", "--no-progress"]
 ALGOS = {"offline_iql": "iql", "offline_cql": "cql", "offline_td3bc": "td3bc"}
 
 
-def _load(name):
-    spec = importlib.util.spec_from_file_location(f"example_{name}", ROOT / "examples" / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod  # dataclasses look their module up while the file executes
-    spec.loader.exec_module(mod)
-    return mod
 
 
-@pytest.fixture(scope="module")
-def data_root(tmp_path_factory):
-    root = tmp_path_factory.mktemp("minari")
-    old = {k: os.environ.get(k) for k in ("MINARI_DATASETS_PATH", "TORCHRL_LAMO_CACHE")}
-    write_dataset(root, rollout_episodes(limits=(30, 40, 25, 50, 20, 35), seed=3))
-    os.environ["MINARI_DATASETS_PATH"] = str(root)
-    os.environ["TORCHRL_LAMO_CACHE"] = str(root / "cache")
-    yield root
-    for k, v in old.items():
-        if v is None:
-            os.environ.pop(k, None)
-        else:
-            os.environ[k] = v
 
 
 def test_transitions_are_the_datasets_rows(data_root):
@@ -95,7 +74,7 @@ def test_transitions_are_the_datasets_rows(data_root):
 
 @pytest.mark.parametrize("name", list(ALGOS))
 def test_smoke_schema_and_exact_resume(data_root, tmp_path, name):
-    mod = _load(name)
+    mod = load_example(name)
     full = mod.main(SMOKE + ["--out", str(tmp_path / "full"), "--seed", "1"])
     _check_schema(full, tmp_path / "full", ALGOS[name])
     assert full["config"]["context_len"] == 1 and full["baseline"]["transitions"] == full["dataset"]["num_transitions"]
@@ -124,7 +103,7 @@ def test_losses_reach_only_their_own_optimizer_and_critic_loss_decreases(data_ro
     batch of the tiny dataset the critic's loss goes down within 60 steps."""
     from torchrl_lamo.datasets import LaMoReplayBuffer, TransitionSampler
 
-    mod = _load(name)
+    mod = load_example(name)
     cfg = mod.Config(hidden=64, steps=60, **({"depth": 2, "cql_n_actions": 4} if name == "offline_cql" else {}))
     rb = LaMoReplayBuffer("hopper-medium", ratio=1.0, seed=0, context_len=1, batch_size=8)
     batch = TransitionSampler(rb, batch_size=128, seed=0).sample()
