@@ -29,6 +29,12 @@ Outputs (prefix ``benchmarks/results/scores`` for the ``cpu`` preset,
     python benchmarks/scores.py --preset paper --tasks hopper,halfcheetah,walker2d \\
         --ratios 0.005,0.01,0.1,1 --seeds 0,1,2 --extra "--device cuda"    # the GPU grid
     python benchmarks/scores.py --preset cpu --seeds 0,1,2 --engine ray --address auto   # on a Ray cluster
+    python benchmarks/scores.py --grid benchmarks/grids/cpu_comparison.yaml --collect \
+        --out-prefix benchmarks/results/scores_cpu_comparison     # a grid file's cells (and records)
+
+``--grid GRID.yaml`` takes the tasks, ratios, seeds, methods and flags from a sweep's grid file
+(its method names must be ones this script labels), records included: the table of a grid run
+in pieces on several machines.
 """
 
 from __future__ import annotations
@@ -171,7 +177,8 @@ def _run_record(cell: dict) -> dict:
             rec["detail"] = recs[-1].get("detail", "")
     if cell.get("finished"):
         rec.update({k: cell.get(k) for k in ("score", "score_detail", "train_wall_time_s", "train_steps",
-                                             "script_wall_time_s", "params", "backbone", "n_evals")})
+                                             "script_wall_time_s", "params", "backbone", "n_evals", "source",
+                                             "versions")})
     return rec
 
 
@@ -219,6 +226,23 @@ def comparisons(cells_: list[dict], reference: str = "lamo") -> list[dict]:
     return out
 
 
+def run_versions(runs: list[dict]) -> str:
+    """The library versions the finished runs used: one list when they agree, else each
+    differing package with its versions and how many runs used each."""
+    seen: dict[str, dict[str, int]] = {}
+    for r in runs:
+        for k, v in (r.get("versions") or {}).items():
+            seen.setdefault(k, {}).setdefault(str(v), 0)
+            seen[k][str(v)] += 1
+    if not seen:
+        return ""
+    same = ", ".join(f"{k} {next(iter(v))}" for k, v in seen.items() if len(v) == 1)
+    differ = "; ".join(f"{k} " + ", ".join(f"{ver} ({n} runs)" for ver, n in sorted(v.items()))
+                       for k, v in seen.items() if len(v) > 1)
+    return (f"- runs' versions: {same}" if not differ else
+            f"- runs' versions DIFFER (scores may not be comparable): {differ}; the same in all: {same}")
+
+
 def write_markdown(result: dict, path: Path) -> None:
     m = result["machine"]
     lines = [
@@ -228,6 +252,7 @@ def write_markdown(result: dict, path: Path) -> None:
         + (f", GPU {m['gpu']}" if m.get("gpu") else ""),
         "- versions: " + ", ".join(f"{k} {v}" for k, v in m["versions"].items()),
         f"- command: `{result['command']}`",
+        *([v] if (v := run_versions([r for r in result["runs"] if str(r["status"]).startswith("done")])) else []),
         f"- load average at start {m['loadavg_start']}, at end {result.get('loadavg_end')}",
         *([f"- {result['args']['note']}"] if result.get("args", {}).get("note") else []),
         f"- budget: every algorithm runs its script's `{result['preset']}` preset (same data, sampler, evaluator); "
@@ -307,6 +332,8 @@ def plot(result: dict, path: Path) -> None:
 
 def main(argv=None) -> dict:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--grid", default=None,
+                   help="a sweep GRID.yaml: its cells replace --preset/--tasks/--ratios/--seeds/--algos/--extra")
     p.add_argument("--preset", default="cpu", help="preset of every example script: smoke, cpu or paper")
     p.add_argument("--tasks", default="hopper")
     p.add_argument("--ratios", default="0.01")
@@ -337,8 +364,16 @@ def main(argv=None) -> dict:
     p.add_argument("--num-cpus", type=int, default=None, help="ray: CPUs of a local Ray instance")
     args = p.parse_args(argv)
 
-    from torchrl_lamo.sweep import Grid, run_sweep
+    from torchrl_lamo.sweep import Grid, load_grid, run_sweep
 
+    if args.grid:
+        grid = load_grid(args.grid, out=args.runs_dir)
+        unknown = [m.name for m in grid.methods if m.name not in ALGOS]
+        if unknown:
+            raise SystemExit(f"--grid {args.grid}: method {unknown[0]!r} has no label here; known: {', '.join(ALGOS)}")
+        args.preset, args.runs_dir = grid.preset, str(grid.out)
+        args.tasks, args.ratios = ",".join(grid.tasks), ",".join(f"{r:g}" for r in grid.ratios)
+        args.seeds, args.algos = ",".join(map(str, grid.seeds)), ",".join(m.name for m in grid.methods)
     algos = [a.strip() for a in args.algos.split(",") if a.strip()]
     for a in algos:
         if a not in ALGOS:
@@ -359,7 +394,7 @@ def main(argv=None) -> dict:
               "machine": C.machine_info(device), "runs": []}
     t_start = time.perf_counter()
     datasets = {}
-    for task in tasks:
+    for task in ([] if args.grid else tasks):
         if args.dataset:
             datasets[task] = args.dataset
         elif args.preset == "smoke" and not args.dry_run:
@@ -370,7 +405,7 @@ def main(argv=None) -> dict:
             if not (args.dry_run or args.collect):
                 _wait_for_dataset(f"{task}-medium", args.wait_data)
     run_args, session_args = split_extra(extra)
-    grid = Grid.from_dict(dict(
+    grid = grid if args.grid else Grid.from_dict(dict(
         name=f"scores-{args.preset}", root=str(ROOT), out=str(runs_dir), preset=args.preset, tasks=tasks,
         ratios=ratios, seeds=seeds, methods={a: {} for a in algos},  # the sweep's built-in methods
         args=run_args, session_args=session_args, datasets=datasets, retries=args.retries, timeout_s=args.timeout,

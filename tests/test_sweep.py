@@ -158,6 +158,46 @@ def test_rerun_skips_finished_cells(grid, local_summary):
     assert [c["status"] for c in dry["cells"]] == ["skipped", "skipped"]
 
 
+def test_records_let_a_fresh_checkout_skip_finished_cells(local_summary, tmp_path):
+    """A grid with ``records``: finished cells are copied there; a new machine (no run folders)
+    skips them and builds the same table; changed flags or a corrupt record run the cell again."""
+    out, local = local_summary
+    records = tmp_path / "records"
+    path = tmp_path / "grid.yaml"
+    path.write_text(yaml.safe_dump({**SMOKE_GRID, "records": str(records)}))
+    first = main([str(path), "--out", str(out), "--collect"])  # the finished run folders are recorded
+    assert first["table"] == local["table"]
+    files = sorted(records.rglob("*.json"))
+    assert [f.relative_to(records).as_posix() for f in files] == ["lamo/hopper-r1-s0.json", "lamo/hopper-r1-s1.json"]
+    rec = json.loads(files[0].read_text())
+    res = json.loads((out / "lamo" / "hopper-r1-s0" / "results.json").read_text())
+    assert rec["results"] == {k: v for k, v in res.items() if k != "train_log"} and rec["seed"] == 0
+    assert rec["command"][0] == "examples/offline_lamo.py" and "--out" not in rec["command"]
+    assert "--threads" not in rec["command"]  # session flags do not change what a cell is
+    mtimes = [f.stat().st_mtime_ns for f in files]
+    main([str(path), "--out", str(out), "--collect"])
+    assert [f.stat().st_mtime_ns for f in files] == mtimes  # an unchanged record is not rewritten
+
+    fresh = tmp_path / "fresh-machine"  # no run folders at all
+    again = main([str(path), "--out", str(fresh)])
+    assert [c["status"] for c in again["cells"]] == ["skipped", "skipped"]
+    assert [c["source"] for c in again["cells"]] == ["record", "record"]
+    assert again["table"] == local["table"] and not (fresh / "lamo").exists()
+
+    files[1].write_text("{not json")  # a cut or corrupt record: that cell is not finished
+    dry = main([str(path), "--out", str(fresh), "--dry-run"])
+    assert [c["status"] for c in dry["cells"]] == ["skipped", "dry-run"]
+    changed = tmp_path / "changed.yaml"  # other flags: the record is not this cell's result
+    changed.write_text(yaml.safe_dump({**SMOKE_GRID, "records": str(records),
+                                       "args": [*SMOKE_GRID["args"], "--lr", "1e-4"]}))
+    dry = main([str(changed), "--out", str(fresh), "--dry-run"])
+    assert [c["status"] for c in dry["cells"]] == ["dry-run", "dry-run"]
+    same_as_out = tmp_path / "same.yaml"
+    same_as_out.write_text(yaml.safe_dump({**SMOKE_GRID, "out": str(out), "records": str(out)}))
+    with pytest.raises(UsageError, match="records is the run folders' root"):
+        main([str(same_as_out)])
+
+
 def test_torchrun_and_gpu_cells_command_and_resources(tmp_path):
     from torchrl_lamo.sweep import Grid
     from torchrl_lamo.sweep.cell import cell_command
@@ -265,3 +305,8 @@ def test_score_table_verdicts_name_the_separation():
     assert verdict["bc"].startswith("LaMo beats BC beyond the 95% interval")
     assert "are not separated at this budget" in verdict["iql"]
     assert verdict["cql"] == "LaMo vs CQL: one seed, no interval."
+    # the header says when cells ran with other library versions (a MuJoCo upgrade changes the data)
+    runs = [{"versions": {"torch": "2.13.0", "mujoco": "4.0.1"}}, {"versions": {"torch": "2.13.0", "mujoco": "4.1.0"}},
+            {"versions": {"torch": "2.13.0", "mujoco": "4.1.0"}}]
+    assert scores.run_versions(runs[1:]) == "- runs' versions: torch 2.13.0, mujoco 4.1.0"
+    assert "DIFFER" in scores.run_versions(runs) and "mujoco 4.0.1 (1 runs), 4.1.0 (2 runs)" in scores.run_versions(runs)

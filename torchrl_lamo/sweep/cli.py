@@ -32,6 +32,7 @@ from .._utils.io import atomic_write_bytes, atomic_write_json
 from .cell import attempt_records, cell_command, cell_state
 from .engines import ENGINES
 from .grid import Cell, Grid, load_grid
+from .records import read_record, sync_record
 from .table import collect, format_markdown, table_rows
 
 __all__ = ["main", "run_sweep", "summary_paths"]
@@ -101,7 +102,7 @@ def run_sweep(grid: Grid, *, engine: str = "local", dry_run: bool = False, colle
     status: dict[str, str] = {}
     for c in cells:
         state = cell_state(grid.run_dir(c))
-        if state == "finished":
+        if state == "finished" or read_record(grid, c) is not None:
             status[c.key] = "skipped"
         elif collect_only:
             status[c.key] = "not run (--collect)"
@@ -114,6 +115,8 @@ def run_sweep(grid: Grid, *, engine: str = "local", dry_run: bool = False, colle
         "command": command, "started_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
         "seeds": list(grid.seeds), "grid": grid.to_dict(),
         "engine_options": {k: v for k, v in engine_kw.items() if v is not None}}
+    if not dry_run:
+        _sync_records(grid, cells)
     n = len(cells)
     n_skip = sum(s == "skipped" for s in status.values())
     print(f"[sweep] {grid.name}: {n} cells, {n_skip} finished already (skipped), engine {engine}; runs in {grid.out}",
@@ -148,6 +151,7 @@ def run_sweep(grid: Grid, *, engine: str = "local", dry_run: bool = False, colle
                 return
             if event == "done":
                 status[cell.key] = info["status"]
+                _sync_records(grid, [cell])
                 done[0] += 1
                 recs = attempt_records(grid, cell, sweep_id)
                 wall = sum(r.get("wall_s") or 0 for r in recs)
@@ -174,6 +178,18 @@ def run_sweep(grid: Grid, *, engine: str = "local", dry_run: bool = False, colle
     print(f"[sweep] wrote {summary_json} and {table_md}")
     print(format_markdown(rows), end="")
     return result
+
+
+def _sync_records(grid: Grid, cells: list[Cell]) -> None:
+    """Copy the results of every finished run folder among ``cells`` to the grid's records."""
+    if grid.records is None:
+        return
+    from .cell import read_results
+
+    for c in cells:
+        res = read_results(grid.run_dir(c))
+        if res is not None and res.get("finished") and sync_record(grid, c, res):
+            print(f"[sweep] {c.label()}: recorded in {grid.records}", flush=True)
 
 
 def _cell_records(grid: Grid, cells: list[Cell], status: dict[str, str], sweep_id: str,

@@ -37,7 +37,7 @@ METHODS: dict[str, dict[str, Any]] = {
 }
 
 GRID_FIELDS = ("name", "root", "out", "preset", "tasks", "ratios", "seeds", "methods", "args", "session_args",
-               "datasets", "env", "retries", "timeout_s")
+               "datasets", "env", "retries", "timeout_s", "records")
 METHOD_FIELDS = ("script", "args", "preset", "resources")
 RESOURCE_FIELDS = ("cpus", "gpus", "nproc")
 
@@ -96,6 +96,7 @@ class Grid:
     env: dict[str, str] = field(default_factory=dict)  # extra environment variables of every trial
     retries: int = 1  # a failed cell is tried again this many times (resumed when it left a checkpoint)
     timeout_s: float | None = None  # one attempt is killed after this long
+    records: Path | None = None  # finished cells' results, kept apart from the run folders (sweep/records.py)
     source: str = "GRID.yaml"
 
     # ------------------------------------------------------------------ cells
@@ -113,6 +114,7 @@ class Grid:
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
         d["root"], d["out"] = str(self.root), str(self.out)
+        d["records"] = None if self.records is None else str(self.records)
         return d
 
     # ------------------------------------------------------------------ parsing
@@ -131,6 +133,13 @@ class Grid:
         if not root.is_dir():
             raise UsageError(f"{source}: root {root} is not a folder; set root: to the repository holding the scripts.")
         out = (base / str(values.get("out") or Path("runs") / "sweeps" / name)).resolve()
+        records = values.get("records")
+        if records is not None and (not isinstance(records, str) or not records):
+            raise UsageError(f"{source}: records must be a folder path (e.g. records: benchmarks/results/cells/"
+                             f"{name}) or omitted, got {records!r}.")
+        records = None if records is None else (base / records).resolve()
+        if records is not None and records == out:
+            raise UsageError(f"{source}: records is the run folders' root ({out}); give it a folder of its own.")
         preset = values.get("preset", "smoke")
         if not isinstance(preset, str) or not preset:
             raise UsageError(f"{source}: preset must be a preset name (smoke, cpu or paper), got {preset!r}.")
@@ -180,7 +189,8 @@ class Grid:
         return cls(name=name, root=root, out=out, preset=preset, tasks=tuple(str(t) for t in tasks),
                    ratios=tuple(ratios), seeds=tuple(seeds), methods=methods, args=args, session_args=session_args,
                    datasets={str(k): v for k, v in datasets.items()}, env={str(k): str(v) for k, v in env.items()},
-                   retries=retries, timeout_s=None if timeout is None else float(timeout), source=source)
+                   retries=retries, timeout_s=None if timeout is None else float(timeout), records=records,
+                   source=source)
 
 
 def load_grid(path: str | os.PathLike, **overrides: Any) -> Grid:

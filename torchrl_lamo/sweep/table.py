@@ -1,5 +1,6 @@
-"""The score table of a sweep, read from the run folders' ``results.json`` alone: the same
-numbers whichever engine (or machine) ran the cells, and the same as a ``--collect`` later."""
+"""The score table of a sweep, read from the run folders' ``results.json`` alone (or, for a cell
+whose run folder is gone, from its record: ``sweep/records.py``): the same numbers whichever
+engine (or machine) ran the cells, and the same as a ``--collect`` later."""
 
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ from typing import Any
 
 from .cell import read_results
 from .grid import Cell, Grid
+from .records import read_record
 
 __all__ = ["bootstrap_difference", "collect", "format_markdown", "mean_std", "run_summary", "table_rows"]
 
@@ -27,6 +29,7 @@ def run_summary(res: dict) -> dict[str, Any]:
         "backbone": cfg.get("backbone"),
         "run_seed": cfg.get("seed"),  # the seed the run itself recorded
         "n_evals": len(res.get("evals") or []),
+        "versions": cfg.get("versions"),  # a table of cells run on several machines says where they differ
     }
 
 
@@ -74,7 +77,9 @@ def collect(grid: Grid, cells: Iterable[Cell] | None = None) -> list[dict[str, A
                                "run_dir": str(grid.run_dir(c)), "finished": False}
         res = read_results(grid.run_dir(c))
         if res is not None and res.get("finished"):
-            rec.update(run_summary(res), finished=True)
+            rec.update(run_summary(res), finished=True, source="run folder")
+        elif (kept := read_record(grid, c)) is not None:
+            rec.update(run_summary(kept["results"]), finished=True, source="record")
         out.append(rec)
     return out
 
