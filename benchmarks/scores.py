@@ -59,13 +59,17 @@ _LABELS = {
     "torchrl-dt": dict(paper="DT", label="TorchRL DT"),
     "bc": dict(paper="BC", label="BC"),
     "lamo-no-pretrain": dict(paper=None, label="LaMo w/o pre-training"),
+    "lamo-lm0.1": dict(paper="LaMo", label="LaMo, language term 0.1"),
     "wiki-rl": dict(paper=None, label="Wiki-RL"),
     "iql": dict(paper="IQL", label="IQL"),
     "cql": dict(paper="CQL", label="CQL"),
     "td3bc": dict(paper=None, label="TD3+BC"),
 }
 DEFAULT_ALGOS = ("lamo", "dt-paper", "torchrl-dt", "bc")  # the committed cpu-preset table
-ALGOS = {name: dict(script=METHODS[name]["script"], extra=list(METHODS[name]["args"]), **v)
+# Methods a grid file defines by a spec (not sweep built-ins): their script and flags.
+_SPECS = {"lamo-lm0.1": dict(script="examples/offline_lamo.py", args=["--lm-weight", "0.1"])}
+ALGOS = {name: dict(script=(METHODS.get(name) or _SPECS[name])["script"],
+                    extra=list((METHODS.get(name) or _SPECS[name])["args"]), **v)
          for name, v in _LABELS.items()}
 
 # LAMO_FACTS.md: MuJoCo medium, normalised, mean of 3 seeds: LaMo / DT / CQL / IQL / BC.
@@ -82,6 +86,12 @@ PAPER = {
     ("walker2d", 0.01): dict(LaMo=74.5, DT=38.9, CQL=69.7, IQL=44.5, BC=65.3),
     ("walker2d", 0.1): dict(LaMo=70.4, DT=70.2, CQL=75.2, IQL=69.5, BC=66.7),
     ("walker2d", 1.0): dict(LaMo=73.3, DT=70.2, CQL=81.1, IQL=81.0, BC=57.5),
+    # Sparse-reward and Atari (LAMO_FACTS.md: LaMo / DT only; Atari normalised by the DQN random/expert).
+    ("reacher2d", 1.0): dict(LaMo=33.0, DT=22.8),
+    ("breakout", 1.0): dict(LaMo=473.4, DT=402.8),
+    ("breakout", 0.1): dict(LaMo=136.9, DT=45.0),
+    ("qbert", 1.0): dict(LaMo=79.0, DT=28.9),
+    ("pong", 1.0): dict(LaMo=125.6, DT=116.1),
 }
 
 
@@ -407,7 +417,7 @@ def main(argv=None) -> dict:
     run_args, session_args = split_extra(extra)
     grid = grid if args.grid else Grid.from_dict(dict(
         name=f"scores-{args.preset}", root=str(ROOT), out=str(runs_dir), preset=args.preset, tasks=tasks,
-        ratios=ratios, seeds=seeds, methods={a: {} for a in algos},  # the sweep's built-in methods
+        ratios=ratios, seeds=seeds, methods={a: ({} if a in METHODS else _SPECS[a]) for a in algos},
         args=run_args, session_args=session_args, datasets=datasets, retries=args.retries, timeout_s=args.timeout,
         env={"HF_HUB_OFFLINE": "1"}), source="benchmarks/scores.py")
     kw = dict(max_concurrent=args.max_concurrent or (1 if args.engine == "local" else None))
