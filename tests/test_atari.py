@@ -1,6 +1,7 @@
 """Atari (issue 13): the preprocessed env, generated frame datasets read back through Minari,
 frame stacking at sampling time, the CNN path's padding invariance, the evaluator against a
-plain gymnasium loop, and the smoke run of examples/offline_lamo.py on Breakout."""
+plain gymnasium loop, the smoke run of examples/offline_lamo.py on Breakout, and the Qbert RAM
+controller (its decoding against the env, its score against random play, its generated data)."""
 
 import json
 import sys
@@ -254,3 +255,124 @@ def test_sampled_atari_actions_do_not_depend_on_the_batch():
     both = Evaluator("breakout", targets=[90, 120], **kw).evaluate(_FrameLogits())
     alone = Evaluator("breakout", targets=[90], **kw).evaluate(_FrameLogits())
     assert both[0]["episodes"] == alone[0]["episodes"]
+
+
+# ---------------------------------------------------------------------- Qbert (RAM controller)
+def _qbert_wait_until_standing(env, decode, limit=200):
+    """NOOP until Q*bert has stood on one cube for 3 steps (the game counts a landing a step after
+    the position reaches the cube); returns (cube, reward collected)."""
+    ret, run, last = 0.0, 0, None
+    for _ in range(limit):
+        cube = decode(env.unwrapped.ale.getRAM())["cube"]
+        run = run + 1 if cube is not None and cube == last else 0
+        last = cube
+        if run >= 3:
+            return cube, ret
+        ret += env.step(0)[1]
+    raise AssertionError("Q*bert never landed")
+
+
+def _qbert_jump(env, action, decode):
+    """Hold ``action`` until Q*bert leaves his cube, then wait until he lands: (new cube, reward)."""
+    start, ret = _qbert_wait_until_standing(env, decode)
+    for _ in range(40):
+        ret += env.step(action)[1]
+        if decode(env.unwrapped.ale.getRAM())["cube"] != start:
+            break
+    cube, r = _qbert_wait_until_standing(env, decode)
+    return cube, ret + r
+
+
+def test_qbert_ram_decoding_follows_the_env():
+    """From the top, down-right, down-left, down-left, up-right land on the expected cubes (the
+    decoded position), and each first landing flips that cube's colour byte (+25)."""
+    from torchrl_lamo.datasets.atari import qbert_decode
+
+    env = make_atari_env("qbert", frame_stack=1, noop_max=0)
+    env.reset(seed=0)
+    assert env.unwrapped.get_action_meanings() == ["NOOP", "FIRE", "UP", "RIGHT", "LEFT", "DOWN"]
+    for _ in range(40):  # the game starts after a short pause
+        env.step(0)
+    cube, _ = _qbert_wait_until_standing(env, qbert_decode)
+    assert cube == (0, 0)
+    start = qbert_decode(env.unwrapped.ale.getRAM())["colours"]
+    assert len(set(start.values())) == 1  # a new round: every cube has the start colour
+    for action, want in [(3, (1, 1)), (5, (2, 1)), (5, (3, 1)), (2, (2, 1))]:
+        before = qbert_decode(env.unwrapped.ale.getRAM())["colours"]
+        cube, ret = _qbert_jump(env, action, qbert_decode)
+        assert cube == want, (action, cube, want)
+        after = qbert_decode(env.unwrapped.ale.getRAM())["colours"]
+        changed = {rc for rc in after if after[rc] != before[rc]}
+        # any other change is Sam (green) jumping on a flipped cube: it turns back to the start colour;
+        # landing on Sam catches him (+300, on this seed at (2, 1))
+        assert all(after[rc] == start[rc] for rc in changed - {want})
+        if before[want] == start[want]:  # a cube still to flip: its byte changes, +25
+            assert want in changed and after[want] != start[want] and ret in (25.0, 325.0)
+        else:  # (2, 1) again: already flipped, it stays, no reward
+            assert want not in changed and ret in (0.0, 300.0)
+    assert env.unwrapped.ale.lives() == 4  # no life lost on the way
+    env.close()
+
+
+def _qbert_return(policy, seed, steps):
+    env = make_atari_env("qbert", frame_stack=1)
+    env.reset(seed=seed)
+    ret = 0.0
+    for _ in range(steps):
+        _, r, term, trunc, _ = env.step(policy(env.unwrapped.ale.getRAM()))
+        ret += r
+        if term or trunc:
+            break
+    env.close()
+    return ret
+
+
+def test_qbert_controller_beats_a_random_policy():
+    """With epsilon 0 the controller clears the first round (21 cubes, +3,100 bonus) within 600
+    steps; uniformly random actions mostly jump off the pyramid."""
+    from torchrl_lamo.datasets.atari import get_controller
+
+    ctrl_rets, rand_rets = [], []
+    for seed in (0, 1):
+        ctrl = get_controller("qbert", epsilon=0.0)
+        rng = np.random.default_rng(seed)
+        ctrl_rets.append(_qbert_return(lambda ram: ctrl.act(ram, rng, 6), seed, 600))
+        rng2 = np.random.default_rng(seed)
+        rand_rets.append(_qbert_return(lambda ram: int(rng2.integers(6)), seed, 600))
+    assert min(ctrl_rets) >= 21 * 25 + 3100, ctrl_rets
+    assert max(rand_rets) < 1000, rand_rets
+    # the card holds the controller's settings as committed
+    from torchrl_lamo.datasets.atari import CONTROLLERS, load_controller_card
+
+    card = load_controller_card("qbert")
+    assert card["controller"]["epsilon"] == CONTROLLERS["qbert"].epsilon
+    assert card["controller"]["params"] == CONTROLLERS["qbert"].params
+    assert card["eval"]["episodes"] == 20 and 2000 <= card["eval"]["return_mean"] <= 6000
+
+
+def test_generated_qbert_dataset_reads_back_through_minari(tmp_path):
+    """One generated qbert-medium episode: Minari returns the actions and rewards of a direct replay
+    of the controller from the recorded seed and RNG stream, and lossless frames."""
+    import minari
+
+    from _tiny_minari import using_data_roots
+    from torchrl_lamo.datasets.atari import episode_rng, get_controller, run_episode
+    from torchrl_lamo.datasets.frames import load_frame_dataset
+    from torchrl_lamo.datasets.generate import generate_dataset
+
+    did = "torchrl_lamo/qbert/medium-1-seed0-v0"
+    with using_data_roots(tmp_path):
+        generate_dataset("qbert-medium", transitions=1, seed=0, progress=False)
+        eps = list(minari.load_dataset(did).iterate_episodes())
+        fd = load_frame_dataset(did)
+    assert len(eps) == 1 and fd.num_actions == 6
+    e = eps[0]
+    env = make_atari_env("qbert", frame_stack=1)
+    ref = run_episode(env, get_controller("qbert"), 0, episode_rng(0, 0))
+    env.close()
+    np.testing.assert_array_equal(e.actions, ref["actions"])
+    np.testing.assert_array_equal(e.rewards, np.asarray(ref["rewards"]))
+    np.testing.assert_array_equal(e.observations, ref["frames"])
+    assert e.terminations[-1] and sum(e.rewards) > 0
+    np.testing.assert_array_equal(fd.transitions["action"].numpy(), e.actions)
+    np.testing.assert_array_equal(fd.transitions["next", "reward"][:, 0].numpy(), np.asarray(e.rewards, np.float32))
