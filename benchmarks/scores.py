@@ -188,7 +188,7 @@ def _run_record(cell: dict) -> dict:
     if cell.get("finished"):
         rec.update({k: cell.get(k) for k in ("score", "score_detail", "train_wall_time_s", "train_steps",
                                              "script_wall_time_s", "params", "backbone", "n_evals", "source",
-                                             "versions")})
+                                             "versions", "hardware")})
     return rec
 
 
@@ -237,11 +237,13 @@ def comparisons(cells_: list[dict], reference: str = "lamo") -> list[dict]:
 
 
 def run_versions(runs: list[dict]) -> str:
-    """The library versions the finished runs used: one list when they agree, else each
-    differing package with its versions and how many runs used each."""
+    """The library versions (and CPU model and kernel set, where recorded) the finished runs used:
+    one list when they agree, else each differing entry with its values and how many runs had each."""
     seen: dict[str, dict[str, int]] = {}
     for r in runs:
-        for k, v in (r.get("versions") or {}).items():
+        hw = r.get("hardware") or {}
+        cpu = {k: hw[k] for k in ("cpu_model", "cpu_capability") if hw.get(k)}  # kernels change fp32 bits
+        for k, v in {**(r.get("versions") or {}), **cpu}.items():
             seen.setdefault(k, {}).setdefault(str(v), 0)
             seen[k][str(v)] += 1
     if not seen:

@@ -245,3 +245,47 @@ def test_scores_tables_from_cached_runs(tmp_path):
     md = prefix.with_suffix(".md").read_text()
     assert "45.0 +/- 5.0" in md and "52.0 (LaMo)" in md
     assert prefix.with_suffix(".png").stat().st_size > 0
+
+
+def test_official_speed_bad_paths_give_one_line_errors(tmp_path):
+    """``official_speed.py`` says in one line which of --official-dir / --official-python is wrong
+    (no official code or venv needed: the checks run before any worker starts)."""
+    osp = _load("official_speed")
+
+    def error(*argv):
+        with pytest.raises(SystemExit) as exc:
+            osp.main(list(argv))
+        msg = str(exc.value)
+        assert "\n" not in msg and "Traceback" not in msg
+        return msg
+
+    assert error("--official-dir", str(tmp_path), "--official-python", sys.executable).startswith(
+        f"--official-dir {tmp_path}:")
+    checkout = tmp_path / "lamo"  # looks like the official checkout: the python is checked next
+    (checkout / "experiment-d4rl" / "decision_transformer" / "models").mkdir(parents=True)
+    (checkout / "experiment-d4rl" / "decision_transformer" / "models" / "decision_transformer.py").write_text("")
+    assert "not an executable file" in error("--official-dir", str(checkout),
+                                             "--official-python", str(tmp_path / "no-python"))
+    fake = tmp_path / "python-without-loralib"
+    fake.write_text("#!/bin/sh\necho \"ModuleNotFoundError: No module named 'loralib'\" >&2\nexit 1\n")
+    fake.chmod(0o755)
+    msg = error("--official-dir", str(checkout), "--official-python", str(fake))
+    assert msg.startswith(f"--official-python {fake}: cannot import") and "loralib" in msg
+    assert "--official-variants" in error("--official-dir", str(checkout), "--official-python", str(fake),
+                                          "--official-variants", "nope")
+
+
+def test_official_speed_interleaves_and_compares():
+    osp = _load("official_speed")
+    order = osp.schedule(["no_lm", "runsh", "lm"], [("lm0", "fp32"), ("lm", "fp32")])
+    assert [k for k, _ in order] == ["official", "ours", "official", "ours", "official"]
+    recs = [{"label": lbl, "wall_s": w, "cpu_s": w, "loss": 0.1, "loadavg": [2.0, 2.0, 2.0]}
+            for lbl, w in (("official/no_lm", 20.0), ("official/lm", 40.0), ("ours/lm0/fp32", 5.0),
+                           ("ours/lm/fp32", 10.0), ("official/no_lm", 22.0), ("ours/lm0/fp32", 5.0))]
+    rows = osp.summarise(recs, threads=2)
+    assert rows["official/no_lm"]["step_s"] == pytest.approx(21.0) and rows["ours/lm0/fp32"]["cpu_share"] == 0.5
+    r = osp.ratios(rows, ["fp32"])
+    assert r["lambda0_vs_official_no_lm/fp32"]["speedup"] == pytest.approx(4.2)
+    assert r["lambda0_vs_official_no_lm/fp32"]["meets_target"]
+    assert r["lm_vs_official_lm/fp32"]["speedup"] == pytest.approx(4.0)
+    assert "lambda0_vs_official_runsh/fp32" not in r  # no runsh row timed

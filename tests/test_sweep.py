@@ -310,3 +310,5 @@ def test_score_table_verdicts_name_the_separation():
             {"versions": {"torch": "2.13.0", "mujoco": "4.1.0"}}]
     assert scores.run_versions(runs[1:]) == "- runs' versions: torch 2.13.0, mujoco 4.1.0"
     assert "DIFFER" in scores.run_versions(runs) and "mujoco 4.0.1 (1 runs), 4.1.0 (2 runs)" in scores.run_versions(runs)
+    runs[2]["hardware"] = {"cpu_model": "AMD EPYC", "cpu_capability": "AVX2"}
+    assert "cpu_capability" in scores.run_versions(runs[1:]) and "DIFFER" not in scores.run_versions(runs[2:])

@@ -30,6 +30,7 @@ def run_summary(res: dict) -> dict[str, Any]:
         "run_seed": cfg.get("seed"),  # the seed the run itself recorded
         "n_evals": len(res.get("evals") or []),
         "versions": cfg.get("versions"),  # a table of cells run on several machines says where they differ
+        "hardware": cfg.get("hardware"),
     }
 
 
