@@ -30,7 +30,8 @@ def test_normalized_score_percent():
 
 def test_names_and_errors():
     assert get_task("hopper-medium") is get_task("hopper") is get_task("Hopper-v5")
-    assert known_datasets() == ["breakout-medium", "halfcheetah-medium", "hopper-medium", "pong-medium", "qbert-medium",
+    assert known_datasets() == ["breakout-medium", "halfcheetah-medium", "hopper-medium", "kitchen-complete",
+                                "kitchen-mixed", "kitchen-partial", "pong-medium", "qbert-medium",
                                 "reacher2d-medium", "walker2d-medium"]
     with pytest.raises(ValueError, match="halfcheetah.*hopper.*reacher2d.*walker2d"):
         get_task("ant-expert")

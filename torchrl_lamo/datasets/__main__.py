@@ -2,6 +2,9 @@
 
     python -m torchrl_lamo.datasets train-policy hopper [--steps N] [--seed S]
     python -m torchrl_lamo.datasets generate hopper-medium [--transitions N] [--seed S] [--out DIR]
+    python -m torchrl_lamo.datasets generate kitchen-partial [--transitions N]   # scripted Kitchen controller
+                                                 # (also kitchen-complete, kitchen-mixed)
+    python -m torchrl_lamo.datasets kitchen-controller [--episodes 20]   # its subtasks per episode
     python -m torchrl_lamo.datasets info hopper-medium
     python -m torchrl_lamo.datasets controller-card breakout [--episodes 20]   # Atari behaviour card
 """
@@ -18,12 +21,13 @@ def main(argv=None) -> int:
     sub = parser.add_subparsers(dest="cmd", required=True)
 
     g = sub.add_parser("generate", help="generate a medium dataset from the committed behaviour policy")
-    g.add_argument("name", help="hopper-medium, halfcheetah-medium, walker2d-medium, reacher2d-medium, breakout-medium "
-                                "or pong-medium")
-    g.add_argument("--transitions", type=int, default=1_000_000,
-                   help="minimum transitions (whole episodes); any size other than 1,000,000 (or a --seed other "
-                        "than 0) is written under its own id, torchrl_lamo/<task>/medium-<N>-seed<S>-v0, never "
-                        "under the canonical torchrl_lamo/<task>/medium-v0")
+    g.add_argument("name", help="hopper-medium, halfcheetah-medium, walker2d-medium, reacher2d-medium, breakout-medium, "
+                                "pong-medium, qbert-medium, kitchen-complete, kitchen-partial or kitchen-mixed")
+    g.add_argument("--transitions", type=int, default=None,
+                   help="minimum transitions (whole episodes; default 1,000,000; Kitchen: the Minari port's size, partial 136,950); any other "
+                        "size (or a --seed other than 0) is written under its own id, "
+                        "torchrl_lamo/<task>/medium-<N>-seed<S>-v0, never under the canonical "
+                        "torchrl_lamo/<task>/medium-v0 (kitchen: torchrl_lamo/kitchen/scripted-<kind>-...)")
     g.add_argument("--seed", type=int, default=0)
     g.add_argument("--out", default=None, help="Minari datasets root (default $MINARI_DATASETS_PATH or ~/.minari/datasets)")
     g.add_argument("--policy", default=None, help="a policy .safetensors instead of the committed one")
@@ -46,10 +50,15 @@ def main(argv=None) -> int:
                    help="fallback: export the evaluated snapshot closest to the band instead of training")
 
     c = sub.add_parser("controller-card", help="evaluate an Atari RAM controller and write its card (policies/)")
-    c.add_argument("task", help="breakout or pong")
+    c.add_argument("task", help="breakout, qbert or pong")
     c.add_argument("--episodes", type=int, default=20)
     c.add_argument("--seed", type=int, default=10_000, help="reset seeds seed*10**6 + k")
     c.add_argument("--out", default=None, help="card path (default torchrl_lamo/datasets/policies/<task>-medium.json)")
+
+    k = sub.add_parser("kitchen-controller", help="run the scripted Kitchen controller: subtasks per episode")
+    k.add_argument("--episodes", type=int, default=20)
+    k.add_argument("--seed", type=int, default=0, help="reset seeds seed*10**6 + k (those of generate)")
+    k.add_argument("--noise", type=float, default=0.05, help="action noise std (the generator's)")
 
     i = sub.add_parser("info", help="where a dataset resolves, its size, mean return and normalised score")
     i.add_argument("name")
@@ -88,6 +97,12 @@ def main(argv=None) -> int:
 
             card = write_controller_card(args.task, episodes=args.episodes, seed=args.seed, out=args.out)
             print(json.dumps(card["eval"], indent=2))
+        elif args.cmd == "kitchen-controller":
+            from .kitchen import evaluate_controller
+
+            if args.episodes < 1:
+                raise ValueError(f"--episodes {args.episodes}: must be >= 1")
+            print(json.dumps(evaluate_controller(args.episodes, seed=args.seed, noise=args.noise), indent=2))
         elif args.cmd == "info":
             from .frames import make_replay_buffer
 

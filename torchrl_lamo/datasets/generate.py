@@ -36,7 +36,7 @@ import torch
 from .._utils.runtime import num_threads
 from ..envs.tasks import Task, get_task
 from ._staging import move_into_place, remove_stale_staging, staging_dir
-from .resolve import CANONICAL_TRANSITIONS, generated_dataset_id, minari_root
+from .resolve import generated_dataset_id, minari_root
 
 if TYPE_CHECKING:  # the SAC module is imported only when a policy is needed
     from .behavior import BatchedPolicy
@@ -148,7 +148,7 @@ def _collect(policy, env_id, transitions, seed, num_envs, progress, gen, gym, Ep
 
 def generate_dataset(
     name: str = "hopper-medium",
-    transitions: int = CANONICAL_TRANSITIONS,
+    transitions: int | None = None,
     seed: int = 0,
     out: str | os.PathLike | None = None,
     policy_file: str | os.PathLike | None = None,
@@ -160,8 +160,11 @@ def generate_dataset(
     """Generate the dataset ``name`` and return its Minari dataset directory.
 
     Args:
-        name: ``"hopper-medium"``, ``"halfcheetah-medium"``, ``"walker2d-medium"`` or ``"reacher2d-medium"``.
-        transitions: minimum number of transitions (whole episodes are kept).
+        name: ``"hopper-medium"``, ``"halfcheetah-medium"``, ``"walker2d-medium"``, ``"reacher2d-medium"``,
+            an Atari ``"<game>-medium"`` or ``"kitchen-complete"`` / ``"kitchen-partial"`` /
+            ``"kitchen-mixed"`` (the scripted Kitchen controller, :mod:`torchrl_lamo.datasets.kitchen`).
+        transitions: minimum number of transitions (whole episodes are kept); default the task's
+            canonical size (1,000,000; Kitchen: the Minari port's, e.g. kitchen-partial 136,950).
         seed: seed of the episode resets and of the action noise.
         out: Minari datasets root to write into (default ``$MINARI_DATASETS_PATH``
             or ``~/.minari/datasets``).
@@ -176,7 +179,13 @@ def generate_dataset(
     """
     import minari
 
+    from .resolve import has_generator
+
     task: Task = get_task(name)
+    if not has_generator(task):
+        raise ValueError(f"{name}: no local generator for {task.name}; download Minari's {task.minari_remote_id} "
+                         "where the remote is reachable")
+    transitions = task.canonical_transitions if transitions is None else int(transitions)
     if transitions < 1:
         raise ValueError(f"transitions must be >= 1, got {transitions}")
     root = Path(out) if out is not None else minari_root()
@@ -189,6 +198,8 @@ def generate_dataset(
         )
     if task.is_atari:  # a RAM controller, single-frame Minari data (torchrl_lamo/datasets/atari.py)
         return _generate_atari(task, transitions, seed, root, final, dataset_id, progress)
+    if task.is_kitchen:  # a scripted controller, dict observations (torchrl_lamo/datasets/kitchen.py)
+        return _generate_kitchen(task, transitions, seed, root, final, dataset_id, progress)
     from .behavior import load_policy, load_policy_card, policy_path
 
     policy = load_policy(task, policy_file)
@@ -289,5 +300,18 @@ def _generate_atari(task: Task, transitions: int, seed: int, root: Path, final: 
     keep: list[Path] = []
     with staging_dir(root, "torchrl_lamo", keep) as tmp_root:
         generate_atari_dataset(task, transitions, seed, final, dataset_id, progress, tmp_root)
+        _move_dataset(root, tmp_root, final, dataset_id, keep)
+    return final
+
+
+def _generate_kitchen(task: Task, transitions: int, seed: int, root: Path, final: Path, dataset_id: str,
+                      progress: bool) -> Path:
+    from .kitchen import generate_kitchen_dataset
+
+    root.mkdir(parents=True, exist_ok=True)
+    remove_stale_staging(root)
+    keep: list[Path] = []
+    with staging_dir(root, "torchrl_lamo", keep) as tmp_root:  # written aside, then one rename
+        generate_kitchen_dataset(task, transitions, seed, dataset_id, tmp_root, progress=progress)
         _move_dataset(root, tmp_root, final, dataset_id, keep)
     return final

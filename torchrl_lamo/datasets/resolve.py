@@ -20,6 +20,12 @@ small or differently seeded dataset never takes the name later runs expect. The 
 ``"hopper-medium"`` resolves to the official or the canonical generated dataset only, never
 to a sized one (pass the sized id to use it). :func:`ensure_dataset` is the trainers' entry
 point: it resolves, and generates when asked to and allowed.
+
+Franka Kitchen (docs/kitchen.md) resolves per dataset name in the same order: ``"kitchen-partial"``
+(also ``"kitchen-partial-medium"``) -> the local ``D4RL/kitchen/partial-v2``, then the local scripted
+data ``torchrl_lamo/kitchen/scripted-partial-v0`` (the canonical one: the port's 136,950 transitions,
+seed 0; sized ids such as ``torchrl_lamo/kitchen/scripted-partial-2k-seed0-v0`` otherwise), then
+the Minari remote ``D4RL/kitchen/partial-v2``; the same for ``kitchen-complete`` and ``kitchen-mixed``.
 """
 from __future__ import annotations
 
@@ -41,6 +47,7 @@ __all__ = [
     "ensure_dataset",
     "minari_root",
     "generated_dataset_id",
+    "has_generator",
     "parse_generated_dataset_id",
     "remote_dataset_id",
 ]
@@ -71,42 +78,89 @@ def _task(task: Task | str) -> Task:
     return get_task(task) if isinstance(task, str) else task
 
 
-def generated_dataset_id(task: Task | str, transitions: int = CANONICAL_TRANSITIONS, seed: int = 0) -> str:
+def has_generator(task: Task | str) -> bool:
+    """Whether this package can generate the task's data (every task here; a Kitchen row without a
+    ``generated_id_root`` would not)."""
+    task = _task(task)
+    return not task.is_kitchen or task.generated_id_root is not None
+
+
+def _id_root(task: Task) -> str:
+    return task.generated_id_root or f"torchrl_lamo/{task.name}/medium"
+
+
+def generated_dataset_id(task: Task | str, transitions: int | None = None, seed: int = 0) -> str:
     """The Minari id a generated dataset of ``transitions`` transitions and data ``seed`` gets.
 
-    ``torchrl_lamo/<task>/medium-v0`` for the canonical (1M transitions, seed 0) dataset;
-    ``torchrl_lamo/<task>/medium-<N//1000>k-seed<S>-v0`` when ``N`` is a multiple of 1000,
-    else ``torchrl_lamo/<task>/medium-<N>-seed<S>-v0``."""
+    ``torchrl_lamo/<task>/medium-v0`` for the canonical (the task's ``canonical_transitions``, 1M for
+    MuJoCo, and seed 0) dataset; ``torchrl_lamo/<task>/medium-<N//1000>k-seed<S>-v0`` when ``N`` is
+    a multiple of 1000, else ``torchrl_lamo/<task>/medium-<N>-seed<S>-v0``. Kitchen-partial's root is
+    ``torchrl_lamo/kitchen/scripted-partial``."""
     task = _task(task)
-    n, s = int(transitions), int(seed)
+    if not has_generator(task):
+        raise ValueError(f"{task.name} has no local generator; use Minari's {task.minari_remote_id}")
+    n = task.canonical_transitions if transitions is None else int(transitions)
+    s = int(seed)
     if n < 1 or s < 0:
         raise ValueError(f"transitions must be >= 1 and seed >= 0, got {transitions}, {seed}")
-    if n == CANONICAL_TRANSITIONS and s == 0:
-        return f"torchrl_lamo/{task.name}/medium-v0"
+    if n == task.canonical_transitions and s == 0:
+        return f"{_id_root(task)}-v0"
     size = f"{n // 1000}k" if n % 1000 == 0 else str(n)
-    return f"torchrl_lamo/{task.name}/medium-{size}-seed{s}-v0"
+    return f"{_id_root(task)}-{size}-seed{s}-v0"
 
 
 _SIZED = re.compile(r"^torchrl_lamo/(?P<task>[a-z0-9_]+)/medium(?:-(?P<n>\d+)(?P<k>k?)-seed(?P<seed>\d+))?-v0$")
+_SIZE = r"(?:-(?P<n>\d+)(?P<k>k?)-seed(?P<seed>\d+))?-v0$"
+
+
+def _own_root_task(dataset_id: str) -> tuple[Task, re.Match] | None:
+    """A generated id under a task's own root (Kitchen: ``torchrl_lamo/kitchen/scripted-partial...``)."""
+    from ..envs.tasks import TASKS
+
+    for task in TASKS.values():
+        if task.generated_id_root is not None:
+            m = re.match("^" + re.escape(task.generated_id_root) + _SIZE, str(dataset_id))
+            if m:
+                return task, m
+    return None
 
 
 def parse_generated_dataset_id(dataset_id: str) -> tuple[Task, int, int] | None:
     """``(task, transitions, seed)`` of an id made by :func:`generated_dataset_id`, else ``None``."""
-    m = _SIZED.match(str(dataset_id))
-    if not m:
-        return None
-    try:
-        task = get_task(m["task"])
-    except ValueError:
-        return None
+    own = _own_root_task(dataset_id)
+    if own is not None:
+        task, m = own
+    else:
+        m = _SIZED.match(str(dataset_id))
+        if not m:
+            return None
+        try:
+            task = get_task(m["task"])
+        except ValueError:
+            return None
     if m["n"] is None:
-        return task, CANONICAL_TRANSITIONS, 0
+        return task, task.canonical_transitions, 0
     n = int(m["n"]) * (1000 if m["k"] else 1)
     return task, n, int(m["seed"])
 
 
+def _task_of_own_id(dataset_id: str) -> Task | None:
+    """The Kitchen task of its D4RL port id or of its generated id (the env id, shared by the three
+    Kitchen tasks, cannot tell them apart)."""
+    from ..envs.tasks import TASKS
+
+    for task in TASKS.values():
+        if task.remote_id is not None and str(dataset_id) == task.remote_id:
+            return task
+    own = _own_root_task(dataset_id)
+    return own[0] if own is not None else None
+
+
 def _task_of_minari_id(dataset_id: str) -> Task | None:
     """The task of a Minari id such as ``atari/breakout/expert-v0`` or ``mujoco/hopper/medium-v0``."""
+    own = _task_of_own_id(dataset_id)
+    if own is not None:
+        return own
     parts = str(dataset_id).split("/")
     try:
         return get_task(parts[1]) if len(parts) >= 3 else None
@@ -140,6 +194,9 @@ def _task_from_metadata(path: Path) -> Task | None:
             env_id = None
     did = meta.get("dataset_id", "")
     did = did if isinstance(did, str) else ""
+    own = _task_of_own_id(did)
+    if own is not None:
+        return own
     for cand in (env_id, did.split("/")[1] if did.count("/") >= 2 else None):
         if cand and isinstance(cand, str):
             try:
@@ -150,7 +207,15 @@ def _task_from_metadata(path: Path) -> Task | None:
 
 
 def _generate_hint(task: Task | None) -> str:
-    name = f"{task.name}-medium" if task is not None else "hopper-medium"
+    name = task.dataset_names[0] if task is not None else "hopper-medium"
+    if task is not None and task.is_kitchen:
+        if not has_generator(task):
+            return (f"download {task.minari_remote_id} where the Minari remote is reachable (`minari download "
+                    f"{task.minari_remote_id}`; {task.name} has no local generator)")
+        return (f"generate it with `python -m torchrl_lamo.datasets generate {name}` ({task.canonical_transitions:,} "
+                "transitions from the scripted controller, docs/kitchen.md; add --transitions N for a smaller, "
+                "separately named one), or download "
+                f"{task.minari_remote_id} where the Minari remote is reachable")
     if task is not None and task.is_atari:
         return (f"generate it with `python -m torchrl_lamo.datasets generate {name}` (1M transitions from the "
                 "committed RAM controller; add --transitions N for a smaller, separately named one), or pass "
@@ -216,7 +281,8 @@ def resolve_dataset(name: str | os.PathLike, allow_download: bool = True) -> Res
         ) from None
     searched = []
     remote = remote_dataset_id(task)  # None for a task outside D4RL (Reacher2d): no remote dataset
-    for did, source in ((remote, "local"), (generated_dataset_id(task), "generated")):
+    generated = generated_dataset_id(task) if has_generator(task) else None  # a task without a generator: none
+    for did, source in ((remote, "local"), (generated, "generated")):
         if did is None:
             continue
         if _is_minari_dir(root / did):
@@ -255,10 +321,10 @@ def ensure_dataset(name: str, *, task: Task | str, generate_transitions: int | N
     """
     task = _task(task)
     name = str(name)
-    canonical = name == f"{task.name}-medium"
+    canonical = name in (f"{task.name}-medium", *task.dataset_names)  # Kitchen: kitchen-partial(-medium)
     parsed = parse_generated_dataset_id(name)
     own_id = parsed is not None and parsed[0].name == task.name
-    generatable = bool(generate_transitions) and (canonical or own_id)
+    generatable = bool(generate_transitions) and (canonical or own_id) and has_generator(task)
     try:
         resolve_dataset(name, allow_download=not generate_transitions)
         return name, False, 0.0
@@ -280,9 +346,10 @@ def ensure_dataset(name: str, *, task: Task | str, generate_transitions: int | N
     from .generate import generate_dataset
 
     print(f"Dataset {name!r} not found (searched: {'; '.join(searched)}): generating {target} ({n} transitions, "
-          f"seed {seed}) from the committed " + ("RAM controller" if task.suite == "atari" else "behaviour policy") + "...")
+          f"seed {seed}) from the " + {"atari": "committed RAM controller", "kitchen": "scripted controller"}.get(
+              task.suite, "committed behaviour policy") + "...")
     t0 = time.perf_counter()
-    generate_dataset(f"{task.name}-medium", transitions=n, seed=seed, dataset_id=target, progress=progress)
+    generate_dataset(task.dataset_names[0], transitions=n, seed=seed, dataset_id=target, progress=progress)
     return target, True, time.perf_counter() - t0
 
 

@@ -57,10 +57,20 @@ class Task:
         medium_band: return band of a D4RL-"medium" behaviour policy (low, high).
         paper: the paper's hyperparameters for this task.
         suite: ``"d4rl"`` (a D4RL MuJoCo task, with a Minari remote "medium" dataset),
-            ``"lamo"`` (a task of the LaMo paper outside D4RL: no remote dataset) or ``"atari"``
+            ``"lamo"`` (a task of the LaMo paper outside D4RL: no remote dataset), ``"atari"``
             (an Atari game on pixels with discrete actions, :mod:`torchrl_lamo.envs.atari`;
-            its medium data are generated here, Minari's Atari datasets are expert-level).
-        sparse_reward: the reward is a 0/1 success signal (Reacher2d).
+            its medium data are generated here, Minari's Atari datasets are expert-level) or
+            ``"kitchen"`` (one of D4RL's Franka Kitchen datasets, :mod:`torchrl_lamo.envs.kitchen`:
+            the task is the dataset, each with its own Minari remote id).
+        sparse_reward: the reward is a 0/1 success signal (Reacher2d) or a count of completed
+            subtasks (Kitchen).
+        dataset_name: the task's dataset name when it is not ``<name>-medium`` (Kitchen: the
+            task name itself, ``kitchen-partial``).
+        remote_id: the Minari remote dataset id when it is not the MuJoCo rule's
+            (``D4RL/kitchen/partial-v2``).
+        generated_id_root: Minari id root of the data generated here when it is not
+            ``torchrl_lamo/<name>/medium`` (``torchrl_lamo/kitchen/scripted-partial``).
+        canonical_transitions: size of the canonical generated dataset (the D4RL dataset's size).
     """
 
     name: str
@@ -74,6 +84,10 @@ class Task:
     paper: PaperHyperparameters = PaperHyperparameters()
     suite: str = "d4rl"
     sparse_reward: bool = False
+    dataset_name: str | None = None
+    remote_id: str | None = None
+    generated_id_root: str | None = None
+    canonical_transitions: int = 1_000_000
 
     def normalized_score(self, ret):
         """D4RL normalised score in percent: ``100 * (R - random) / (expert - random)``.
@@ -84,13 +98,20 @@ class Task:
 
     @property
     def dataset_names(self) -> tuple[str, ...]:
-        return (f"{self.name}-medium",)
+        return (self.dataset_name or f"{self.name}-medium",)
 
     @property
     def minari_remote_id(self) -> str | None:
         """Id of the Minari remote "medium" dataset (``mujoco/hopper/medium-v0``); ``None`` for a
-        task outside D4RL (its data are generated here)."""
+        task outside D4RL (its data are generated here); a Kitchen task's own (``D4RL/kitchen/partial-v2``)."""
+        if self.remote_id is not None:
+            return self.remote_id
         return f"mujoco/{self.name}/medium-v0" if self.suite == "d4rl" else None
+
+    @property
+    def is_kitchen(self) -> bool:
+        """A Franka Kitchen dataset task (``torchrl_lamo/Kitchen-v1``, docs/kitchen.md)."""
+        return self.suite == "kitchen"
 
     @property
     def is_atari(self) -> bool:
@@ -194,6 +215,32 @@ TASKS: dict[str, Task] = {
     ),
 }
 
+# D4RL's Franka Kitchen (torchrl_lamo.envs.kitchen; docs/kitchen.md): one task per dataset, all on
+# torchrl_lamo/Kitchen-v1 (microwave, kettle, light switch, slide cabinet). Return = subtasks completed
+# (0..4), normalised 100 * R / 4; return-to-go unscaled (scale 1, the reference code's); 280-step
+# episodes; the paper's row: K=20, lr 1e-4, weight decay 1e-5, 100K steps, the score the mean of the
+# evaluations in the last 20K; targets 5 and 4 (raw subtasks). Local data: a scripted controller
+# (torchrl_lamo/datasets/kitchen.py) under torchrl_lamo/kitchen/scripted-<kind>; canonical sizes: Minari's ports'.
+_KITCHEN_SIZES = {"complete": 4_209, "partial": 136_950, "mixed": 136_950}  # transitions of Minari's ports
+for _kind, _size in _KITCHEN_SIZES.items():
+    TASKS[f"kitchen-{_kind}"] = Task(
+        name=f"kitchen-{_kind}",
+        env_id="torchrl_lamo/Kitchen-v1",
+        ref_min_score=0.0,
+        ref_max_score=4.0,
+        return_scale=1.0,
+        max_ep_len=280,
+        target_returns=(5.0, 4.0),
+        paper=PaperHyperparameters(lr=1e-4, weight_decay=1e-5, context_len=20, steps=100_000, score_window=0.2),
+        suite="kitchen",
+        sparse_reward=True,
+        dataset_name=f"kitchen-{_kind}",
+        remote_id=f"D4RL/kitchen/{_kind}-v2",
+        generated_id_root=f"torchrl_lamo/kitchen/scripted-{_kind}",
+        canonical_transitions=_size,
+    )
+del _kind, _size
+
 
 def known_tasks() -> list[str]:
     return sorted(TASKS)
@@ -207,7 +254,9 @@ def get_task(name: str) -> Task:
     """Return the :class:`Task` for a task name, a dataset name or a gymnasium id.
 
     Accepts ``"hopper"``, ``"hopper-medium"``, ``"Hopper-v5"`` (case-insensitive); a namespaced
-    id also without its namespace (``"torchrl_lamo/Reacher2d-v0"`` or ``"Reacher2d-v0"``).
+    id also without its namespace (``"torchrl_lamo/Reacher2d-v0"`` or ``"Reacher2d-v0"``). A Kitchen
+    task also answers to ``"kitchen-partial-medium"`` (what the trainers' default ``--dataset
+    <env>-medium`` gives); its env id ``torchrl_lamo/Kitchen-v1`` maps to the first Kitchen row.
 
     Raises:
         ValueError: for an unknown name; the message lists the known names.
@@ -219,7 +268,7 @@ def get_task(name: str) -> Task:
         return TASKS[key]
     for task in TASKS.values():
         env_id = task.env_id.lower()
-        if key in task.dataset_names or key in (env_id, env_id.rsplit("/", 1)[-1]):
+        if key in task.dataset_names or key in (env_id, env_id.rsplit("/", 1)[-1], f"{task.name}-medium"):
             return task
     raise ValueError(
         f"unknown task or dataset {name!r}; known tasks: {', '.join(known_tasks())}; "
