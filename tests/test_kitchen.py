@@ -282,3 +282,24 @@ def test_evaluator_returns_equal_a_plain_gymnasium_replay():
         assert row["return"] == pytest.approx(total)
         np.testing.assert_allclose(td["observation"][j, :15].numpy(), np.stack(seen[:15]), rtol=1e-5, atol=1e-5)
     env.close()
+
+
+def test_lamo_smoke_run_on_the_local_kitchen_data(scripted, monkeypatch, tmp_path):
+    """The issue's kitchen equivalent of the Reacher2d smoke command: the example runs on the
+    scripted data by its task name, with the task's own dataset name and the Kitchen score."""
+    import json
+
+    from _tiny_minari import load_example
+
+    root, _ = scripted
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(root))
+    out = tmp_path / "run"
+    res = load_example("offline_lamo").main(["--preset", "smoke", "--env", "kitchen-partial", "--generate-transitions",
+                                             "600", "--threads", "1", "--no-progress", "--out", str(out)])
+    on_disk = json.loads((out / "results.json").read_text())
+    assert res["finished"] and on_disk["finished"] and (out / "curve.png").exists()
+    assert on_disk["config"]["dataset"] == "kitchen-partial"  # not "kitchen-partial-medium"
+    assert on_disk["dataset"]["resolved"].startswith("torchrl_lamo/kitchen/scripted-partial")
+    assert on_disk["dataset"]["generated_this_run"] is False  # the fixture's data, found by name
+    for e in on_disk["evals"]:
+        assert e["normalized_score"] == pytest.approx(100 * e["mean_return"] / 4)

@@ -26,6 +26,15 @@ from .run_dir import RunDir
 __all__ = ["OfflineSession"]
 
 
+def _default_dataset(env: str) -> str:
+    """The task's own dataset name (``hopper-medium``; a Kitchen task is its dataset, ``kitchen-partial``);
+    ``<env>-medium`` for a name that is not a task (validation reports it)."""
+    try:
+        return get_task(env).dataset_names[0]
+    except ValueError:
+        return f"{env}-medium"
+
+
 class OfflineSession:
     """Set up one run of an offline trainer (``algorithm`` names it in paths and results).
 
@@ -37,7 +46,7 @@ class OfflineSession:
                  data_parallel: bool = False):
         self.t_start = time.perf_counter()
         self.cfg, self.algorithm, self.display_name = cfg, algorithm, display_name
-        cfg.dataset = cfg.dataset or f"{cfg.env}-medium"
+        cfg.dataset = cfg.dataset or _default_dataset(cfg.env)
         cfg.out = cfg.resume or cfg.out or f"runs/{out_prefix or algorithm}-{cfg.env}-r{cfg.ratio:g}-s{cfg.seed}"
         try:
             self.device = resolve_device(cfg.device)
