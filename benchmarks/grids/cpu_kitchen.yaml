@@ -1,0 +1,25 @@
+# Franka Kitchen partial at the cpu preset (issue 14, docs/kitchen.md): ratio 1 of a 50K-transition
+# kitchen-partial generated here by the scripted controller (not D4RL's data: a score on it is not
+# comparable with the paper's Kitchen table, only between the methods), 3 seeds, LaMo with and
+# without the language term, the paper's DT and BC on the same data and evaluator.
+#
+# Budget: every method its cpu preset (400 steps, K=10, evaluated at 200 and 400, 5 episodes per
+# target, targets 5 and 4 raw subtasks, 280-step episodes). Generate the data once first (~4 min):
+#   python -m torchrl_lamo.datasets generate kitchen-partial --transitions 50000
+#   python -m torchrl_lamo.sweep benchmarks/grids/cpu_kitchen.yaml --max-concurrent 2
+#   python benchmarks/scores.py --grid benchmarks/grids/cpu_kitchen.yaml --collect \
+#       --out-prefix benchmarks/results/scores_cpu_kitchen
+name: cpu_kitchen
+out: runs/sweeps/cpu_kitchen
+records: benchmarks/results/cells/cpu_kitchen
+preset: cpu
+tasks: [kitchen-partial]
+ratios: [1]
+seeds: [0, 1, 2]
+methods:
+  lamo: {}
+  lamo-lm0.1: {script: examples/offline_lamo.py, args: [--lm-weight, "0.1"]}
+  dt-paper: {}
+  bc: {}
+session_args: [--no-progress]
+retries: 1
