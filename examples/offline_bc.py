@@ -38,13 +38,34 @@ class Config(BaseConfig):
     grad_clip: float = field(default=0.0, metadata={"help": "global grad-norm clip (0: off)"})
 
 
-PRESETS = {
+BASE_PRESETS = {
     "paper": dict(steps=100_000, eval_every=2500, eval_episodes=20, targets="paper"),
     # Same data and evaluation budget as offline_lamo.py --preset cpu.
     "cpu": dict(precision="fp32", steps=400, eval_every=200, eval_episodes=5, targets="paper-min", generate_transitions=50_000),
     "smoke": dict(precision="fp32", hidden=32, batch_size=16, steps=6, eval_every=3, eval_episodes=2, targets="paper-min",
                   eval_max_steps=30, log_every=1),
 }
+# On Atari, the step and evaluation budget of offline_lamo.py's Atari presets (docs/atari.md), so BC
+# trains as long as LaMo and plays the same capped games: full games (27,000 agent steps) for paper;
+# 1,500 steps and one evaluation of 3 episodes capped at 2,500 agent steps for cpu.
+ATARI = {"paper": dict(eval_max_steps=27_000),
+         "cpu": dict(steps=1500, eval_every=1500, eval_episodes=3, eval_max_steps=2500),
+         "smoke": {}}
+
+
+def _by_task(name: str):
+    def preset(env: str) -> dict:
+        from torchrl_lamo.envs.tasks import get_task
+
+        try:
+            atari = get_task(env).is_atari
+        except ValueError:
+            atari = False  # validation reports the unknown env
+        return {**BASE_PRESETS[name], **(ATARI[name] if atari else {})}
+    return preset
+
+
+PRESETS = {name: _by_task(name) for name in BASE_PRESETS}  # parse_config calls each with --env
 
 
 def main(argv=None) -> dict:

@@ -376,3 +376,16 @@ def test_generated_qbert_dataset_reads_back_through_minari(tmp_path):
     assert e.terminations[-1] and sum(e.rewards) > 0
     np.testing.assert_array_equal(fd.transitions["action"].numpy(), e.actions)
     np.testing.assert_array_equal(fd.transitions["next", "reward"][:, 0].numpy(), np.asarray(e.rewards, np.float32))
+
+
+def test_bc_takes_lamos_atari_budget_and_keeps_its_mujoco_one():
+    """BC on Atari trains and plays as long as LaMo's Atari cpu preset (the same capped games);
+    on MuJoCo its presets are unchanged."""
+    from _tiny_minari import load_example
+
+    bc, lamo = load_example("offline_bc"), load_example("offline_lamo")
+    atari_bc, atari_lamo = bc.PRESETS["cpu"]("breakout"), lamo.PRESETS["cpu"]("breakout")
+    for key in ("steps", "eval_every", "eval_episodes", "eval_max_steps", "generate_transitions"):
+        assert atari_bc[key] == atari_lamo[key], key
+    assert bc.PRESETS["paper"]("pong")["eval_max_steps"] == lamo.PRESETS["paper"]("pong")["eval_max_steps"] == 27_000
+    assert bc.PRESETS["cpu"]("hopper") == bc.BASE_PRESETS["cpu"] and "eval_max_steps" not in bc.PRESETS["cpu"]("hopper")
