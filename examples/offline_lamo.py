@@ -32,7 +32,8 @@ from dataclasses import dataclass, field  # noqa: E402
 from typing import Literal  # noqa: E402
 
 from torchrl_lamo._utils.runtime import cuda_present  # noqa: E402
-from torchrl_lamo.trainer.config import BaseConfig, UsageError, cli, paper_task_row, parse_config  # noqa: E402
+from torchrl_lamo.trainer.config import (BaseConfig, UsageError, cli, paper_backbone, paper_task_row,  # noqa: E402
+                                         parse_config)
 
 
 @dataclass
@@ -91,9 +92,10 @@ class Config(BaseConfig):
 PRESETS = {
     # The paper's settings (GPT-2 small; needs the Hugging Face hub or a local copy of gpt2), with the
     # task's own row of the paper's table (lr, weight decay, K, steps, batch, LoRA rank): Walker2d's
-    # weight decay is 1e-4, the other MuJoCo tasks' 1e-5.
-    "paper": lambda env: dict(
-        backbone="gpt2", pretrained=True, finetune="lora", warmup_steps=2500, grad_clip=0.25, eval_every=2500,
+    # weight decay is 1e-4, the other MuJoCo tasks' 1e-5. GPT-2 medium where the paper used it (Kitchen
+    # complete at ratio 0.3, partial at 1).
+    "paper": lambda env, ratio=None: dict(
+        backbone=paper_backbone(env, ratio), pretrained=True, finetune="lora", warmup_steps=2500, grad_clip=0.25, eval_every=2500,
         eval_episodes=20, targets="paper", lm_weight=0.1, lm_batch_size=2, lm_block_len=1024, lm_heldout_blocks=8,
         **paper_task_row(env, "lr", "weight_decay", "context_len", "steps", "batch_size", "lora_rank")),
     # < 10 min on 2 CPU cores, dataset generation included: the offline SmolLM2-135M (first 2 of its
@@ -120,10 +122,10 @@ class _ByTask(dict):
         super().__init__(base if isinstance(base, dict) else {})
         self.base, self.atari = base, atari
 
-    def __call__(self, env: str) -> dict:
+    def __call__(self, env: str, ratio: float | None = None) -> dict:
         from torchrl_lamo.envs.tasks import get_task
 
-        values = self.base(env) if callable(self.base) and not isinstance(self.base, dict) else dict(self)
+        values = self.base(env, ratio) if callable(self.base) and not isinstance(self.base, dict) else dict(self)
         try:
             atari = get_task(env).is_atari
         except ValueError:

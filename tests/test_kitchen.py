@@ -303,3 +303,21 @@ def test_lamo_smoke_run_on_the_local_kitchen_data(scripted, monkeypatch, tmp_pat
     assert on_disk["dataset"]["generated_this_run"] is False  # the fixture's data, found by name
     for e in on_disk["evals"]:
         assert e["normalized_score"] == pytest.approx(100 * e["mean_return"] / 4)
+
+
+def test_paper_preset_takes_gpt2_medium_where_the_paper_did():
+    """The paper ran GPT-2 medium on Kitchen complete at ratio 0.3 and partial at 1, small elsewhere."""
+    from _tiny_minari import load_example
+
+    from torchrl_lamo.trainer.config import parse_config
+
+    lamo = load_example("offline_lamo")
+
+    def backbone(*argv):
+        return parse_config(lamo.Config, lamo.PRESETS, ["--preset", "paper", *argv], ablations=lamo.ABLATIONS).backbone
+
+    assert backbone("--env", "kitchen-partial", "--ratio", "1") == "gpt2-medium"
+    assert backbone("--env", "kitchen-complete", "--ratio", "0.3") == "gpt2-medium"
+    assert backbone("--env", "kitchen-partial", "--ratio", "0.1") == backbone("--env", "kitchen-complete") == "gpt2"
+    assert backbone("--env", "hopper", "--ratio", "1") == "gpt2"
+    assert backbone("--env", "kitchen-partial", "--ratio", "1", "--backbone", "gpt2") == "gpt2"  # a flag wins

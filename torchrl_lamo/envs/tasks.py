@@ -31,6 +31,8 @@ class PaperHyperparameters:
             (last 20K of 100K -> 0.2).
         batch_size: segments per step.
         lora_rank: LoRA rank of each of Q, K, V.
+        large_lm_ratios: the ratios at which the paper used GPT-2 medium instead of GPT-2 small
+            (Kitchen complete 0.3 and partial 1).
     """
 
     lr: float = 1e-4
@@ -40,6 +42,12 @@ class PaperHyperparameters:
     score_window: float = 0.2
     batch_size: int = 64
     lora_rank: int = 16
+    large_lm_ratios: tuple[float, ...] = ()
+
+    def backbone(self, ratio: float | None) -> str:
+        """The paper's LM for this task at ``ratio``: ``gpt2-medium`` where it used the larger one."""
+        return "gpt2-medium" if ratio is not None and any(abs(ratio - r) < 1e-9 for r in self.large_lm_ratios) \
+            else "gpt2"
 
 
 @dataclass(frozen=True)
@@ -221,6 +229,7 @@ TASKS: dict[str, Task] = {
 # episodes; the paper's row: K=20, lr 1e-4, weight decay 1e-5, 100K steps, the score the mean of the
 # evaluations in the last 20K; targets 5 and 4 (raw subtasks). Local data: a scripted controller
 # (torchrl_lamo/datasets/kitchen.py) under torchrl_lamo/kitchen/scripted-<kind>; canonical sizes: Minari's ports'.
+_KITCHEN_LARGE_LM = {"complete": (0.3,), "partial": (1.0,)}  # the paper's GPT-2 medium cells
 _KITCHEN_SIZES = {"complete": 4_209, "partial": 136_950, "mixed": 136_950}  # transitions of Minari's ports
 for _kind, _size in _KITCHEN_SIZES.items():
     TASKS[f"kitchen-{_kind}"] = Task(
@@ -231,7 +240,8 @@ for _kind, _size in _KITCHEN_SIZES.items():
         return_scale=1.0,
         max_ep_len=280,
         target_returns=(5.0, 4.0),
-        paper=PaperHyperparameters(lr=1e-4, weight_decay=1e-5, context_len=20, steps=100_000, score_window=0.2),
+        paper=PaperHyperparameters(lr=1e-4, weight_decay=1e-5, context_len=20, steps=100_000, score_window=0.2,
+                                   large_lm_ratios=_KITCHEN_LARGE_LM.get(_kind, ())),
         suite="kitchen",
         sparse_reward=True,
         dataset_name=f"kitchen-{_kind}",

@@ -28,7 +28,7 @@ from typing import Any, Literal
 
 from .._utils.errors import UsageError
 
-__all__ = ["UsageError", "BaseConfig", "paper_task_row", "parse_config", "cli", "config_to_yaml", "load_config_file", "TrainingInterrupted",
+__all__ = ["UsageError", "BaseConfig", "paper_backbone", "paper_task_row", "parse_config", "cli", "config_to_yaml", "load_config_file", "TrainingInterrupted",
            "SESSION_FIELDS"]
 
 # Options of one invocation, not of the run: they may change on --resume and are never replayed.
@@ -179,6 +179,17 @@ def paper_task_row(env: str, *names: str) -> dict[str, Any]:
     return {n: getattr(row, n) for n in names}
 
 
+def paper_backbone(env: str, ratio: float | None) -> str:
+    """The paper's LM for ``env`` at ``ratio``: GPT-2 small, or GPT-2 medium in the cells where the
+    paper used it (Kitchen complete 0.3, partial 1; :attr:`PaperHyperparameters.large_lm_ratios`)."""
+    from ..envs.tasks import get_task
+
+    try:
+        return get_task(env).paper.backbone(ratio)
+    except ValueError:
+        return "gpt2"
+
+
 # ---------------------------------------------------------------------- saved configs
 def config_to_yaml(cfg: BaseConfig) -> str:
     """The run's config as YAML (what ``--config FILE`` reads back); session options left out."""
@@ -236,7 +247,8 @@ def parse_config(config_cls, presets: dict[str, dict], argv=None, *, description
     """Build ``config_cls`` from ``argv`` (see the module docstring); returns the config.
 
     ``presets`` maps a name to a dict of field values, or to a callable ``env -> dict`` for
-    presets that depend on the task (``--preset paper`` reads the paper's per-task table).
+    presets that depend on the task (``--preset paper`` reads the paper's per-task table), or
+    ``(env, ratio) -> dict`` for one that also depends on ``--ratio`` (``None`` when not given).
     ``default_preset`` may be a callable returning the name (evaluated once).
     ``ablations`` maps ``--ablation NAME`` to field values layered on the preset (so an
     ablation is one flag away from the method at any budget): defaults < preset < ablation
@@ -250,6 +262,7 @@ def parse_config(config_cls, presets: dict[str, dict], argv=None, *, description
     pre.add_argument("--config", default=None)
     pre.add_argument("--resume", default=None)
     pre.add_argument("--env", default=None)
+    pre.add_argument("--ratio", type=float, default=None)
     pre.add_argument("--ablation", default=None)
     known, _ = pre.parse_known_args(argv)
     if known.ablation is not None and known.ablation not in (ablations or {}):
@@ -271,7 +284,8 @@ def parse_config(config_cls, presets: dict[str, dict], argv=None, *, description
             bundle = presets[preset]
             if callable(bundle):  # a preset that depends on the task (the paper's per-task table)
                 env = known.env or next(f.default for f in dataclasses.fields(config_cls) if f.name == "env")
-                bundle = bundle(env)
+                # ... and, for one taking a second argument, on the ratio (the paper's LM size per cell)
+                bundle = bundle(env, known.ratio) if _takes_two(bundle) else bundle(env)
             values.update(bundle)
             values["preset"] = preset
         if known.ablation is not None:
@@ -291,6 +305,16 @@ def parse_config(config_cls, presets: dict[str, dict], argv=None, *, description
     cfg = config_cls(**{k: getattr(ns, k) for k in fields})
     cfg.validate()
     return cfg
+
+
+def _takes_two(fn) -> bool:
+    import inspect
+
+    try:
+        params = inspect.signature(fn).parameters.values()
+    except (TypeError, ValueError):
+        return False
+    return sum(p.kind in (p.POSITIONAL_ONLY, p.POSITIONAL_OR_KEYWORD) for p in params) >= 2
 
 
 def _explicit_fields(parser: argparse.ArgumentParser, argv: list[str]) -> set[str]:
