@@ -3,6 +3,9 @@
 # comparable with the paper's Kitchen table, only between the methods), 3 seeds, LaMo with and
 # without the language term, the paper's DT and BC on the same data and evaluator.
 #
+# The language term runs on one 256-token block a step (the paper: two of 1,024): with the paper's
+# batch a step took ~10 s here (400 steps ~65 min a run on one thread), with this one ~1-2 s.
+#
 # Budget: every method its cpu preset (400 steps, K=10, evaluated at 200 and 400, 5 episodes per
 # target, targets 5 and 4 raw subtasks, 280-step episodes). Generate the data once first (~4 min):
 #   python -m torchrl_lamo.datasets generate kitchen-partial --transitions 50000
@@ -18,7 +21,7 @@ ratios: [1]
 seeds: [0, 1, 2]
 methods:
   lamo: {}
-  lamo-lm0.1: {script: examples/offline_lamo.py, args: [--lm-weight, "0.1"]}
+  lamo-lm0.1: {script: examples/offline_lamo.py, args: [--lm-weight, "0.1", --lm-batch-size, "1", --lm-block-len, "256"]}
   dt-paper: {}
   bc: {}
 session_args: [--no-progress]
