@@ -6,8 +6,11 @@
 # The language term runs on one 256-token block a step (the paper: two of 1,024): with the paper's
 # batch a step took ~10 s here (400 steps ~65 min a run on one thread), with this one ~1-2 s.
 #
-# Budget: every method its cpu preset (400 steps, K=10, evaluated at 200 and 400, 5 episodes per
-# target, targets 5 and 4 raw subtasks, 280-step episodes). Generate the data once first (~4 min):
+# Budget: every method its cpu preset (K=10, 5 episodes per target, targets 5 and 4 raw subtasks,
+# 280-step episodes) at 2,000 steps, evaluated every 250 (the score: the evaluations in the last 20%).
+# At the preset's 400 steps no method completed a subtask at the last evaluation (LaMo, the DT and
+# BC all scored 0.0 on seed 0; one episode in five completed one at step 200), so 400 steps cannot
+# tell the methods apart here. Generate the data once first (~4 min):
 #   python -m torchrl_lamo.datasets generate kitchen-partial --transitions 50000
 #   python -m torchrl_lamo.sweep benchmarks/grids/cpu_kitchen.yaml --max-concurrent 2
 #   python benchmarks/scores.py --grid benchmarks/grids/cpu_kitchen.yaml --collect \
@@ -20,9 +23,10 @@ tasks: [kitchen-partial]
 ratios: [1]
 seeds: [0, 1, 2]
 methods:
-  lamo: {}
-  lamo-lm0.1: {script: examples/offline_lamo.py, args: [--lm-weight, "0.1", --lm-batch-size, "1", --lm-block-len, "256"]}
-  dt-paper: {}
-  bc: {}
+  lamo: {args: [--steps, "2000", --eval-every, "250"]}
+  lamo-lm0.1: {script: examples/offline_lamo.py, args: [--lm-weight, "0.1", --lm-batch-size, "1", --lm-block-len, "256",
+                                                       --steps, "2000", --eval-every, "250"]}
+  dt-paper: {args: [--steps, "2000", --eval-every, "250"]}
+  bc: {args: [--steps, "2000", --eval-every, "250"]}
 session_args: [--no-progress]
 retries: 1
