@@ -312,3 +312,20 @@ def test_score_table_verdicts_name_the_separation():
     assert "DIFFER" in scores.run_versions(runs) and "mujoco 4.0.1 (1 runs), 4.1.0 (2 runs)" in scores.run_versions(runs)
     runs[2]["hardware"] = {"cpu_model": "AMD EPYC", "cpu_capability": "AVX2"}
     assert "cpu_capability" in scores.run_versions(runs[1:]) and "DIFFER" not in scores.run_versions(runs[2:])
+
+
+@pytest.mark.parametrize("path", sorted((ROOT / "benchmarks" / "grids").glob("*.yaml")), ids=lambda p: p.stem)
+def test_committed_grids_load_and_their_methods_have_score_labels(path, monkeypatch):
+    """Every grid file in benchmarks/grids parses, keeps its records apart from its run folders, and
+    names only methods the score table can label (so --collect never fails on it)."""
+    import importlib.util
+
+    from torchrl_lamo.sweep import load_grid
+
+    monkeypatch.chdir(ROOT)  # the grid files' paths are relative to the repository root
+    grid = load_grid(path)
+    assert grid.records is not None and grid.records != grid.out
+    spec = importlib.util.spec_from_file_location("scores_for_grids", ROOT / "benchmarks" / "scores.py")
+    scores = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(scores)
+    assert {m.name for m in grid.methods} <= set(scores.ALGOS)
