@@ -216,6 +216,14 @@ def main(argv=None):
     p.add_argument("--lm-len", type=int, default=1024)
     p.add_argument("--tiny", action="store_true", help="a tiny GPT-2 shape (smoke runs)")
     args = p.parse_args(argv)
+    serve(args.threads, lambda: OfficialStep(args),
+          lambda worker, cmd: worker.step(cmd["variant"], count=cmd.get("count", False)))
+
+
+def serve(threads: int, make_worker, step) -> None:
+    """The worker protocol, for this worker and ``official_speed.py``'s own: one JSON command per
+    line on stdin (``step``, ``info``, ``quit``), one ``@@R@@`` JSON reply per line on the original
+    stdout (what the timed code prints goes to stderr). ``step(worker, cmd)`` answers a ``step``."""
     proto = os.fdopen(os.dup(1), "w", buffering=1)
     sys.stdout = sys.stderr  # the official code prints its model: keep the protocol stream clean
 
@@ -225,9 +233,9 @@ def main(argv=None):
 
     import torch
 
-    torch.set_num_threads(args.threads)
+    torch.set_num_threads(threads)
     try:
-        worker = OfficialStep(args)
+        worker = make_worker()
     except BaseException as err:  # noqa: BLE001 - report, then exit non-zero
         reply({"error": f"{type(err).__name__}: {err}"})
         raise
@@ -236,7 +244,7 @@ def main(argv=None):
         cmd = json.loads(line)
         try:
             if cmd["cmd"] == "step":
-                reply(worker.step(cmd["variant"], count=cmd.get("count", False)))
+                reply(step(worker, cmd))
             elif cmd["cmd"] == "info":
                 reply(worker.info())
             elif cmd["cmd"] == "quit":

@@ -218,34 +218,10 @@ class OursStep:
 
 
 def _serve_ours(args) -> None:
-    proto = os.fdopen(os.dup(1), "w", buffering=1)
-    sys.stdout = sys.stderr
+    from _official_worker import serve  # stdlib-only at import: the one worker protocol
 
-    def reply(obj):
-        proto.write("@@R@@" + json.dumps(obj) + "\n")
-        proto.flush()
-
-    import torch
-
-    torch.set_num_threads(args.threads)
-    try:
-        worker = OursStep(args, [p for p in args.ours_precisions.split(",") if p])
-    except BaseException as err:  # noqa: BLE001
-        reply({"error": f"{type(err).__name__}: {err}"})
-        raise
-    reply({"ready": True, **worker.info()})
-    for line in sys.stdin:
-        cmd = json.loads(line)
-        try:
-            if cmd["cmd"] == "step":
-                reply(worker.step(cmd["row"], cmd["precision"], count=cmd.get("count", False)))
-            elif cmd["cmd"] == "info":
-                reply(worker.info())
-            elif cmd["cmd"] == "quit":
-                reply({"bye": True})
-                break
-        except Exception as err:  # noqa: BLE001
-            reply({"error": f"{type(err).__name__}: {err}"})
+    serve(args.threads, lambda: OursStep(args, [p for p in args.ours_precisions.split(",") if p]),
+          lambda worker, cmd: worker.step(cmd["row"], cmd["precision"], count=cmd.get("count", False)))
 
 
 # --------------------------------------------------------------------------- schedule and summary
