@@ -1,4 +1,5 @@
 """Loader, resolution, subsampling and generation tests on tiny real Minari datasets."""
+import dataclasses
 import json
 
 import gymnasium as gym
@@ -111,6 +112,25 @@ def test_subsampling_determinism_and_stats(tiny):
     np.testing.assert_allclose(sd["return_to_go"][starts, 0].numpy(), rets / 1000.0, rtol=1e-5)
     assert LaMoReplayBuffer("hopper-medium", ratio=0.001, seed=0, allow_download=False).num_trajectories == 1
     assert LaMoReplayBuffer("hopper-medium", ratio=1, seed=0, allow_download=False).kept_episode_ids == list(range(8))
+
+
+def test_small_ratio_of_a_small_dataset_warns(tiny):
+    """A ratio of a dataset smaller than D4RL's keeps far less than the paper's ratio: say so."""
+    from torchrl_lamo.envs.tasks import get_task
+    from torchrl_lamo.trainer.data import small_data_warning
+
+    task = get_task("hopper")
+    few = LaMoReplayBuffer("hopper-medium", ratio=0.25, seed=0, allow_download=False)
+    assert (few.source_num_episodes, few.num_trajectories) == (8, 2)
+    assert few.info()["source_num_transitions"] == few.source_num_transitions > few.num_transitions
+    note = small_data_warning(few, task)
+    assert note.startswith("warning: --ratio 0.25 of ") and "keeps 2 trajectories" in note
+    assert "--generate-transitions 1000000" in note and "\n" not in note
+    assert small_data_warning(LaMoReplayBuffer("hopper-medium", ratio=1, seed=0, allow_download=False), task) is None
+    # enough trajectories kept, or a dataset of the canonical size: no warning
+    assert small_data_warning(LaMoReplayBuffer("hopper-medium", ratio=0.75, seed=0, allow_download=False), task) is None
+    big = dataclasses.replace(task, canonical_transitions=few.source_num_transitions)
+    assert small_data_warning(few, big) is None
 
 
 @pytest.mark.parametrize("ratio", [0, -0.1, 1.5, "0.5", True, float("nan")])

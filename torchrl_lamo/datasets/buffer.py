@@ -158,6 +158,7 @@ class LaMoReplayBuffer:
         obs_loc, obs_scale: float32 [obs_dim] mean and std (+1e-6) of the kept observations.
         kept_episode_ids: the Minari episode ids kept (sorted list of ints).
         num_trajectories, num_transitions, obs_dim, act_dim.
+        source_num_episodes, source_num_transitions: the size of the whole dataset before subsampling.
         episode_returns: float64 [num_trajectories] returns of the kept episodes.
         return_mean, return_std, normalized_score (percent, D4RL reference).
         replay_buffer: the underlying :class:`torchrl.data.ReplayBuffer`.
@@ -209,6 +210,7 @@ class LaMoReplayBuffer:
         keep = subsample_episodes(all_starts.numel(), ratio, seed)
         starts, lengths = all_starts[keep], all_lengths[keep]
         self.kept_episode_ids = [int(i) for i in all_ids[keep]]
+        self.source_num_episodes, self.source_num_transitions = int(all_starts.numel()), int(n)
 
         # gather the kept transitions (vectorised)
         ep_of = torch.repeat_interleave(torch.arange(keep.numel()), lengths)
@@ -311,6 +313,8 @@ class LaMoReplayBuffer:
             "seed": self.seed,
             "num_trajectories": self.num_trajectories,
             "num_transitions": self.num_transitions,
+            "source_num_episodes": self.source_num_episodes,
+            "source_num_transitions": self.source_num_transitions,
             "return_mean": self.return_mean,
             "return_std": self.return_std,
             "normalized_score": self.normalized_score,

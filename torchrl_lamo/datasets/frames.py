@@ -211,6 +211,7 @@ class FrameReplayBuffer(LaMoReplayBuffer):
         keep = subsample_episodes(all_starts.numel(), ratio, seed)
         starts, lengths = all_starts[keep], all_lengths[keep]
         self.kept_episode_ids = [int(i) for i in episode[all_starts][keep]]
+        self.source_num_episodes, self.source_num_transitions = int(all_starts.numel()), int(n)
         ep_of = torch.repeat_interleave(torch.arange(keep.numel()), lengths)
         new_starts = torch.cumsum(lengths, 0) - lengths
         idx = starts[ep_of] + (torch.arange(ep_of.numel()) - new_starts[ep_of])

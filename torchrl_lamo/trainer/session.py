@@ -5,6 +5,7 @@ loss and its loop body."""
 
 from __future__ import annotations
 
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -18,7 +19,7 @@ from .._utils.seeds import eval_episode_seed
 from ..envs.tasks import get_task
 from ..evaluation import Evaluator, parse_targets
 from .config import BaseConfig, config_to_yaml
-from .data import load_offline_data
+from .data import load_offline_data, small_data_warning
 from .._utils.loggers import make_logger
 from .loop import OfflineTrainer
 from .run_dir import RunDir
@@ -90,6 +91,10 @@ class OfflineSession:
         # behaviour policy's init), and a run must not depend on whether its data existed.
         torch.manual_seed(self.seed)
         self.print(self.data)
+        note = small_data_warning(self.data, self.task)
+        if note:  # printed, and kept in results.json's dataset entry
+            self.print(note, file=sys.stderr)
+            self.dataset_info["warning"] = note
         self.name = f"{out_prefix or algorithm}-{cfg.env}"
         self.logger = make_logger(cfg.logger, self.run.path, self.name) if self.dist.is_main else None
 
