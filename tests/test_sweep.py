@@ -198,6 +198,24 @@ def test_records_let_a_fresh_checkout_skip_finished_cells(local_summary, tmp_pat
         main([str(same_as_out)])
 
 
+def test_local_engine_notes_idle_or_oversubscribed_cores(tmp_path):
+    from torchrl_lamo.sweep import Grid
+    from torchrl_lamo.sweep.engines import cpu_use_note
+
+    g = Grid.from_dict({**SMOKE_GRID, "out": str(tmp_path), "methods": {"lamo": {}, "wide": {
+        "script": "examples/offline_lamo.py", "resources": {"cpus": 2}}}})
+    narrow = [c for c in g.cells() if c.method == "lamo"]  # 2 cells of 1 CPU
+    note = cpu_use_note(g, narrow, max_concurrent=1, cores=2)
+    assert "use 1 of this machine's 2 cores" in note and "--max-concurrent 2" in note
+    assert cpu_use_note(g, narrow, max_concurrent=2, cores=2) is None  # fills the machine
+    assert cpu_use_note(g, narrow[:1], max_concurrent=1, cores=1) is None
+    wide = [c for c in g.cells() if c.method == "wide"]
+    assert cpu_use_note(g, wide, max_concurrent=1, cores=2) is None
+    over = cpu_use_note(g, wide, max_concurrent=2, cores=2)
+    assert "up to 4 threads on 2 cores" in over and "\n" not in over
+    assert cpu_use_note(g, [], max_concurrent=2, cores=2) is None
+
+
 def test_torchrun_and_gpu_cells_command_and_resources(tmp_path):
     from torchrl_lamo.sweep import Grid
     from torchrl_lamo.sweep.cell import cell_command

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import math
 import os
+import sys
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -35,9 +36,41 @@ _SINKS: dict[str, Event] = {}  # sweep id -> its on_event, for the Ray Tune call
 
 
 # ---------------------------------------------------------------------- local
+def _cores() -> int:
+    try:
+        return len(os.sched_getaffinity(0))  # what this process may use (containers, taskset)
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
+def cpu_use_note(grid: Grid, cells: Sequence[Cell], max_concurrent: int, cores: int) -> str | None:
+    """One line when the local engine would leave cores idle or oversubscribe them, else None.
+
+    Each cell's threads are its method's ``resources.cpus`` (``OMP_NUM_THREADS``, cell.py), 1
+    by default: one cell at a time on a 2-core machine uses half of it, and 4 cells of 1 CPU on
+    2 cores slow each other more than they gain (torch threads spin)."""
+    if not cells:
+        return None
+    per_cell = [max(1, int(grid.method(c.method).resources.cpus)) for c in cells]
+    at_once = min(max(1, max_concurrent), len(cells))
+    # the busiest and the idlest moments of the run: the at_once widest / narrowest cells together
+    widest, narrowest = sum(sorted(per_cell)[-at_once:]), sum(sorted(per_cell)[:at_once])
+    if widest > cores:
+        return (f"[sweep] note: {at_once} cell(s) at once x their methods' CPUs use up to {widest} threads on "
+                f"{cores} cores, so cells slow each other; lower --max-concurrent or methods.NAME.resources.cpus.")
+    if narrowest < cores and len(cells) > at_once:
+        return (f"[sweep] note: {at_once} cell(s) at once x their methods' CPUs use {narrowest} of this machine's "
+                f"{cores} cores; raise --max-concurrent (e.g. --max-concurrent {cores}) or give the methods more "
+                f"threads (methods.NAME.resources: {{cpus: N}}).")
+    return None
+
+
 def run_local(grid: Grid, cells: Sequence[Cell], *, sweep_id: str, on_event: Event, max_concurrent: int = 1,
               time_budget_s: float | None = None, **_: Any) -> dict[str, str]:
     """Cells on this machine, ``max_concurrent`` at a time; no new cell after ``time_budget_s``."""
+    note = cpu_use_note(grid, cells, max_concurrent, _cores())
+    if note:
+        print(note, file=sys.stderr, flush=True)
     t0 = time.perf_counter()
     lock = threading.Lock()
 
