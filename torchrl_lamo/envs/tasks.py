@@ -15,7 +15,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-__all__ = ["PaperHyperparameters", "Task", "TASKS", "get_task", "known_tasks", "known_datasets"]
+__all__ = ["PaperHyperparameters", "Task", "TASKS", "default_dataset", "get_task", "known_tasks", "known_datasets"]
 
 
 @dataclass(frozen=True)
@@ -250,6 +250,16 @@ for _kind, _size in _KITCHEN_SIZES.items():
         canonical_transitions=_size,
     )
 del _kind, _size
+
+
+def default_dataset(env: str) -> str:
+    """The dataset a run of ``--env env`` reads when ``--dataset`` is not given: the task's own
+    (``hopper-medium``; a Kitchen task is its dataset, ``kitchen-partial``); ``<env>-medium``
+    for a name that is not a task (validation reports it)."""
+    try:
+        return get_task(env).dataset_names[0]
+    except ValueError:
+        return f"{env}-medium"
 
 
 def known_tasks() -> list[str]:

@@ -6,9 +6,21 @@ grid with ``records: DIR`` also copies each finished cell's ``results.json`` (le
 ``train_log``, which stays in the run folder) to ``DIR/<method>/<task>-r<ratio>-s<seed>.json``,
 small enough to commit. A cell whose run folder is gone but whose record matches the grid
 counts as finished: the sweep skips it and its table reads the record. A record *matches* when
-the flags it was run with (its ``command``: the script and its fresh-run flags, without the
-run folder or the session flags) equal the flags the grid gives that cell now; a grid whose
-flags changed runs the cell again and replaces the record when the new run finishes.
+both
+
+* the flags it was run with (its ``command``: the script and its fresh-run flags, without the
+  run folder or the session flags) equal the flags the grid gives that cell now, and
+* the config those flags resolve to now (the script run with ``--print-config``: defaults <
+  preset < flags, so a changed preset counts) equals the record's ``results.config`` over the
+  fields that define the experiment (:func:`config_diff`: not the session options, the run
+  folder or ``--config``/``--resume``/``--overwrite``; a field the record lacks matches when
+  it holds its default now; what only the record has, versions, hardware, is ignored).
+
+A record that does not match is stale: the sweep says so in one line, runs the cell again and
+replaces the record when the new run finishes; ``--collect`` does not read it. The configs are
+resolved once per grid (one :class:`Grid` object, i.e. one sweep invocation) for every cell
+with a record, by one ``python -m torchrl_lamo.sweep._resolve`` subprocess (torch is imported
+once: seconds); a script that cannot resolve (a usage error) leaves its records unmatched.
 """
 
 from __future__ import annotations
@@ -16,16 +28,29 @@ from __future__ import annotations
 import datetime as _dt
 import json
 import shlex
+import subprocess
+import sys
+import tempfile
+import threading
+import weakref
 from pathlib import Path
 from typing import Any
 
 from .._utils.io import atomic_write_json
+from ..envs.tasks import default_dataset
+from ..trainer.config import _NOT_SAVED, SESSION_FIELDS
 from .grid import Cell, Grid
 
-__all__ = ["FORMAT", "cell_signature", "read_record", "record_path", "sync_record"]
+__all__ = ["FORMAT", "NOT_COMPARED", "cell_signature", "config_diff", "read_record", "record_path", "resolve_configs",
+           "sync_record"]
 
 FORMAT = 1
 DROPPED = ("train_log",)  # per-step losses: in the run folder's results.json and log.csv
+# Config fields that do not define a cell's experiment: this invocation's options (they may
+# change on --resume), the run folder, and the flags about where a config comes from.
+NOT_COMPARED = frozenset(SESSION_FIELDS) | frozenset(_NOT_SAVED) | {"out", "overwrite", "resume", "config",
+                                                                    "progress"}
+RESOLVE_TIMEOUT_S = 600.0
 
 
 def record_path(grid: Grid, cell: Cell) -> Path | None:
@@ -79,8 +104,125 @@ def _ran_with(grid: Grid, cell: Cell) -> list[str]:
     return cell_signature(grid, cell)
 
 
-def read_record(grid: Grid, cell: Cell) -> dict[str, Any] | None:
-    """The cell's record if it exists, parses and matches the grid's flags; else None."""
+def _json(value: Any) -> Any:
+    return json.loads(json.dumps(value, default=str))
+
+
+def _as_run(config: dict[str, Any]) -> dict[str, Any]:
+    """A printed config as the run records it: the session fills a missing ``dataset`` with the
+    task's own (:func:`~torchrl_lamo.envs.tasks.default_dataset`)."""
+    if config.get("dataset") is None and isinstance(config.get("env"), str):
+        config = {**config, "dataset": default_dataset(config["env"])}
+    return config
+
+
+def config_diff(new: dict[str, Any], old: dict[str, Any], defaults: dict[str, Any] | None = None
+                ) -> list[tuple[str, Any, Any]]:
+    """``(field, recorded, now)`` for every experiment field (not :data:`NOT_COMPARED`) of the
+    config a cell resolves to now (``new``) that differs from its record's (``old``), after a
+    JSON round-trip; a field the record lacks differs only when ``new`` holds a value other
+    than its default (``defaults``; a field without a known default always differs). Fields
+    only the record has are ignored. Empty: the record matches."""
+    defaults = defaults or {}
+    new, old = _json(_as_run(new)), _json(old)
+    out = []
+    for key, value in new.items():
+        if key in NOT_COMPARED:
+            continue
+        if key in old:
+            if old[key] != value:
+                out.append((key, old[key], value))
+        elif key not in defaults or _json(defaults[key]) != value:
+            out.append((key, _ABSENT, value))
+    return out
+
+
+class _Absent:
+    def __repr__(self) -> str:
+        return "(absent)"
+
+
+_ABSENT = _Absent()
+
+
+def _show(value: Any) -> str:
+    return repr(value) if value is _ABSENT else (value if isinstance(value, str) else json.dumps(value))
+
+
+class _Resolved:
+    """The configs the cells of one grid resolve to now, computed once (per Grid object)."""
+
+    def __init__(self) -> None:
+        self.lock = threading.Lock()
+        self.configs: dict[str, dict[str, Any]] = {}  # cell key -> {"config", "defaults"} or {"error"}
+        self.said: set[str] = set()  # cells whose stale / unresolved line was printed
+
+
+_RESOLVED: dict[int, tuple[weakref.ref, _Resolved]] = {}
+_RESOLVED_LOCK = threading.Lock()
+
+
+def _resolved_for(grid: Grid) -> _Resolved:
+    with _RESOLVED_LOCK:
+        for k in [k for k, (ref, _) in _RESOLVED.items() if ref() is None]:
+            del _RESOLVED[k]
+        hit = _RESOLVED.get(id(grid))
+        if hit is not None and hit[0]() is grid:
+            return hit[1]
+        state = _Resolved()
+        _RESOLVED[id(grid)] = (weakref.ref(grid), state)
+        return state
+
+
+def _request(grid: Grid, cell: Cell, scratch: Path) -> dict[str, Any]:
+    """The cell's fresh-run command as a request of ``_resolve``: its script and flags, with a
+    throwaway ``--out`` (a script that ignores ``--print-config`` cannot touch the run folder)."""
+    from .cell import cell_command
+
+    script = str(grid.root / grid.method(cell.method).script)
+    cmd = cell_command(grid, cell, "new")
+    argv = cmd[cmd.index(script) + 1:]
+    k = argv.index("--out")
+    argv[k + 1] = str(scratch / cell.method / Path(argv[k + 1]).name)
+    return {"script": script, "argv": argv}
+
+
+def resolve_configs(grid: Grid, cells: list[Cell]) -> dict[str, dict[str, Any]]:
+    """``cell key -> {"config": printed config, "defaults": field defaults}`` (or ``{"error": line}``)
+    for ``cells``, by one ``python -m torchrl_lamo.sweep._resolve`` subprocess in the grid's root,
+    with the trials' environment."""
+    from .cell import trial_env
+
+    if not cells:
+        return {}
+    env = trial_env(grid, cells[0])
+    env["OMP_NUM_THREADS"] = "1"
+    with tempfile.TemporaryDirectory(prefix="sweep-resolve-") as scratch:
+        requests = [_request(grid, c, Path(scratch)) for c in cells]
+        try:
+            proc = subprocess.run([sys.executable, "-m", "torchrl_lamo.sweep._resolve"], input=json.dumps(requests),
+                                  capture_output=True, text=True, cwd=grid.root, env=env, timeout=RESOLVE_TIMEOUT_S)
+            lines, failure = proc.stdout.splitlines(), None
+            if proc.returncode != 0:
+                tail = [ln for ln in proc.stderr.strip().splitlines() if ln.strip()]
+                failure = f"the config resolver exited {proc.returncode}" + (f": {tail[-1][-200:]}" if tail else "")
+        except (OSError, subprocess.TimeoutExpired) as err:
+            lines, failure = [], f"the config resolver failed: {str(err).splitlines()[0]}"
+    out: dict[str, dict[str, Any]] = {}
+    for line in lines:
+        try:
+            rec = json.loads(line)
+        except ValueError:
+            continue  # something a script wrote to the real stdout
+        if isinstance(rec, dict) and isinstance(rec.get("i"), int) and 0 <= rec["i"] < len(cells):
+            out[cells[rec["i"]].key] = rec
+    for c in cells:
+        out.setdefault(c.key, {"error": failure or "the config resolver gave no answer for this cell"})
+    return out
+
+
+def _load_record(grid: Grid, cell: Cell) -> dict[str, Any] | None:
+    """The cell's record if it exists, parses, is finished and was run with the grid's flags."""
     path = record_path(grid, cell)
     if path is None:
         return None
@@ -91,6 +233,49 @@ def read_record(grid: Grid, cell: Cell) -> dict[str, Any] | None:
     if not isinstance(rec, dict) or rec.get("format") != FORMAT or not isinstance(rec.get("results"), dict):
         return None
     if rec.get("command") != cell_signature(grid, cell) or not rec["results"].get("finished"):
+        return None
+    return rec
+
+
+def _config_now(grid: Grid, cell: Cell) -> dict[str, Any]:
+    """The config ``cell`` resolves to now; on the first call for a grid, every cell of it with a
+    record is resolved at once (one subprocess), later misses one by one."""
+    state = _resolved_for(grid)
+    with state.lock:
+        if cell.key not in state.configs:
+            todo = [c for c in grid.cells() if c.key not in state.configs and _load_record(grid, c) is not None]
+            if cell not in todo:
+                todo.append(cell)
+            state.configs.update(resolve_configs(grid, todo))
+        return state.configs[cell.key]
+
+
+def _say_once(grid: Grid, cell: Cell, line: str) -> None:
+    state = _resolved_for(grid)
+    with state.lock:
+        if cell.key in state.said:
+            return
+        state.said.add(cell.key)
+    print(line, flush=True)
+
+
+def read_record(grid: Grid, cell: Cell) -> dict[str, Any] | None:
+    """The cell's record if it exists, parses, matches the grid's flags and the config they
+    resolve to now; else None (a stale record: with one line saying why)."""
+    rec = _load_record(grid, cell)
+    if rec is None:
+        return None
+    now = _config_now(grid, cell)
+    if "error" in now:
+        _say_once(grid, cell, f"[sweep] record of {cell.label()} cannot be checked ({grid.method(cell.method).script} "
+                              f"--print-config: {now['error']}); the cell runs again")
+        return None
+    recorded = rec["results"].get("config")
+    diff = config_diff(now["config"], recorded if isinstance(recorded, dict) else {}, now.get("defaults"))
+    if diff:
+        shown = ", ".join(f"{k} {_show(a)} -> {_show(b)}" for k, a, b in diff[:3])
+        more = f" (+{len(diff) - 3} more)" if len(diff) > 3 else ""
+        _say_once(grid, cell, f"[sweep] record of {cell.label()} is stale: {shown}{more}; the cell runs again")
         return None
     return rec
 

@@ -7,9 +7,11 @@ configs layered in one order:
 
 ``--help`` shows the defaults that apply (the chosen or default preset's), and answers in about
 a second: nothing here imports torch. ``--resume DIR`` takes the run's saved config and lets
-only session options change. :meth:`BaseConfig.validate` checks every range and combination
-before any data, model or env is built; :func:`cli` turns a :class:`UsageError` into one
-line on stderr and exit code 2 (``--debug`` shows the traceback).
+only session options change. ``--print-config`` prints the checked config as one JSON object
+and exits 0 before any work (the sweep compares it with a cell's record, ``sweep/records.py``).
+:meth:`BaseConfig.validate` checks every range and combination before any data, model or env
+is built; :func:`cli` turns a :class:`UsageError` into one line on stderr and exit code 2
+(``--debug`` shows the traceback).
 """
 
 from __future__ import annotations
@@ -29,12 +31,14 @@ from typing import Any, Literal
 from .._utils.errors import UsageError
 
 __all__ = ["UsageError", "BaseConfig", "paper_backbone", "paper_task_row", "parse_config", "cli", "config_to_yaml", "load_config_file", "TrainingInterrupted",
-           "SESSION_FIELDS"]
+           "SESSION_FIELDS", "PRINT_CONFIG"]
 
 # Options of one invocation, not of the run: they may change on --resume and are never replayed.
 SESSION_FIELDS = ("device", "threads", "stop_after", "progress", "logger", "debug", "eval_workers",
                   "compile", "compile_mode", "compile_backend", "fsdp")
 _NOT_SAVED = ("resume", "overwrite", "stop_after", "config")
+PRINT_CONFIG = "--print-config"  # parse_config prints the config as JSON and exits 0 (not a field)
+_PRINT_DEST = "print_config"
 
 
 class TrainingInterrupted(KeyboardInterrupt):
@@ -271,6 +275,10 @@ def parse_config(config_cls, presets: dict[str, dict], argv=None, *, description
         raise UsageError(f"--preset {known.preset}: choose one of {', '.join(sorted(presets))}.")
 
     parser = HfArgumentParser(config_cls, description=description)
+    # Not a field: an action of this invocation, never saved, allowed with --resume.
+    parser.add_argument(PRINT_CONFIG, action="store_true", dest=_PRINT_DEST,
+                        help="print the resolved config (defaults < preset < --config < flags, or the run's "
+                             "saved one with --resume) as one JSON object on stdout and exit 0, before any work")
     fields = {f.name for f in dataclasses.fields(config_cls)}
     values: dict[str, Any] = {}
     if known.resume:
@@ -297,13 +305,16 @@ def parse_config(config_cls, presets: dict[str, dict], argv=None, *, description
     ns = parser.parse_args(argv)
     explicit = _explicit_fields(parser, argv)
     if known.resume:
-        bad = sorted(explicit - set(SESSION_FIELDS) - {"resume"})
+        bad = sorted(explicit - set(SESSION_FIELDS) - {"resume", _PRINT_DEST})
         if bad:
             raise UsageError(
                 f"--resume {known.resume} continues that run with its own saved config; drop "
                 f"{', '.join(_flag(b) for b in bad)} (only {', '.join(_flag(k) for k in SESSION_FIELDS)} may change).")
     cfg = config_cls(**{k: getattr(ns, k) for k in fields})
     cfg.validate()
+    if getattr(ns, _PRINT_DEST):
+        print(json.dumps(cfg.to_dict(), default=str), flush=True)
+        raise SystemExit(0)
     return cfg
 
 

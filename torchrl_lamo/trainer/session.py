@@ -16,7 +16,7 @@ from .._utils.distributed import init_distributed, per_rank, rank_seed
 from .._utils.errors import UsageError
 from .._utils.runtime import hardware, resolve_device, versions
 from .._utils.seeds import eval_episode_seed
-from ..envs.tasks import get_task
+from ..envs.tasks import default_dataset, get_task
 from ..evaluation import Evaluator, parse_targets
 from .config import BaseConfig, config_to_yaml
 from .data import load_offline_data, small_data_warning
@@ -25,15 +25,6 @@ from .loop import OfflineTrainer
 from .run_dir import RunDir
 
 __all__ = ["OfflineSession"]
-
-
-def _default_dataset(env: str) -> str:
-    """The task's own dataset name (``hopper-medium``; a Kitchen task is its dataset, ``kitchen-partial``);
-    ``<env>-medium`` for a name that is not a task (validation reports it)."""
-    try:
-        return get_task(env).dataset_names[0]
-    except ValueError:
-        return f"{env}-medium"
 
 
 class OfflineSession:
@@ -47,7 +38,7 @@ class OfflineSession:
                  data_parallel: bool = False):
         self.t_start = time.perf_counter()
         self.cfg, self.algorithm, self.display_name = cfg, algorithm, display_name
-        cfg.dataset = cfg.dataset or _default_dataset(cfg.env)
+        cfg.dataset = cfg.dataset or default_dataset(cfg.env)
         cfg.out = cfg.resume or cfg.out or f"runs/{out_prefix or algorithm}-{cfg.env}-r{cfg.ratio:g}-s{cfg.seed}"
         try:
             self.device = resolve_device(cfg.device)
