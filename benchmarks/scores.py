@@ -211,7 +211,7 @@ def cells(runs: list[dict], paper_ratio: dict | None = None) -> list[dict]:
 def comparisons(cells_: list[dict], reference: str = "lamo") -> list[dict]:
     """Per (task, ratio): ``reference`` minus each other algorithm, with a 95% bootstrap interval
     (paired by seed; :func:`torchrl_lamo.sweep.table.bootstrap_difference`) and a plain verdict."""
-    from torchrl_lamo.sweep.table import bootstrap_difference
+    from torchrl_lamo.sweep.table import bootstrap_difference, permutation_test
 
     out = []
     by = {(c["task"], c["ratio"], c["algo"]): c for c in cells_}
@@ -227,11 +227,15 @@ def comparisons(cells_: list[dict], reference: str = "lamo") -> list[dict]:
                        verdict=f"{name} vs {other}: one seed, no interval.")
         else:
             rec.update(bootstrap_difference(a, b))
+            perm = permutation_test(a, b)
+            rec.update(p_permutation=perm["p"], p_permutation_min=perm["p_min"], permutation_exact=perm["exact"])
             lo, hi, d = rec["low"], rec["high"], rec["diff"]
             span = f"{d:+.1f} [{lo:+.1f}, {hi:+.1f}]"
             rec["verdict"] = (f"{name} beats {other} beyond the 95% interval ({span})." if lo > 0 else
                               f"{other} beats {name} beyond the 95% interval ({span})." if hi < 0 else
                               f"{name} and {other} are not separated at this budget ({span} contains 0).")
+            rec["verdict"] += (f" Permutation test p = {perm['p']:.3f} ({'paired, ' if perm['paired'] else ''}"
+                               f"{len(a)} vs {len(b)} seeds: the smallest p possible is {perm['p_min']:.3f}).")
         out.append(rec)
     return out
 
@@ -284,7 +288,10 @@ def write_markdown(result: dict, path: Path) -> None:
     comps = result.get("comparisons") or []
     if comps:
         lines += ["", "LaMo minus each method, per cell: the difference of the means and its 95% bootstrap interval "
-                  "(seeds resampled, paired by seed; 10,000 resamples, seed 0).", ""]
+                  "(seeds resampled, paired by seed; 10,000 resamples, seed 0), and a two-sided permutation test "
+                  "(exact: every sign flip of the paired differences). With 3-5 seeds the bootstrap interval is "
+                  "too narrow (it ignores that so few seeds were drawn): read it with the p value, whose floor "
+                  "the seed count sets.", ""]
         lines += [f"- {c['task']} ratio {c['ratio']:g}: {c['verdict']}" for c in comps]
     missing = [r for r in result["runs"] if not str(r["status"]).startswith("done")]
     if missing:

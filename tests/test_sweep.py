@@ -309,6 +309,27 @@ def test_bootstrap_difference_pairs_by_seed_and_is_reproducible():
         bootstrap_difference(a, {})
 
 
+def test_permutation_test_exact_p_values_and_their_floor():
+    from torchrl_lamo.sweep.table import permutation_test
+
+    a = {0: 60.0, 1: 62.0, 2: 58.0, 3: 61.0, 4: 59.0}
+    gap = permutation_test(a, {s: v - 10 for s, v in a.items()})  # every paired difference +10
+    assert gap["paired"] and gap["exact"] and gap["n_relabellings"] == 32
+    assert gap["p"] == pytest.approx(2 / 32) == gap["p_min"]  # the floor of 5 paired seeds: never < 0.05
+    assert permutation_test(a, dict(a))["p"] == 1.0
+    # one sign of five flipped: |mean| 6 is reached by the flips of that one seed and their mirrors
+    mixed = permutation_test({0: 10.0, 1: 10, 2: 10, 3: 10, 4: 0}, {0: 0.0, 1: 0, 2: 0, 3: 0, 4: 10})
+    assert mixed["p"] == pytest.approx(12 / 32)  # |sum| >= 30: 0 or 1 flips of the four tens, either sign
+    split = permutation_test({0: 5.0, 1: 6.0, 2: 7.0}, {10: 1.0, 11: 2.0, 12: 3.0})  # unpaired, separated
+    assert not split["paired"] and split["exact"] and split["n_relabellings"] == 20
+    assert split["p"] == pytest.approx(2 / 20) == split["p_min"]
+    many = permutation_test({i: float(i) for i in range(12)}, {100 + i: float(i) + 0.5 for i in range(12)},
+                            n_resamples=2000)
+    assert not many["exact"] and many["permutation_seed"] == 0 and 0.3 < many["p"] <= 1.0
+    with pytest.raises(ValueError):
+        permutation_test(a, {})
+
+
 def test_score_table_verdicts_name_the_separation():
     import importlib.util
 
@@ -321,6 +342,7 @@ def test_score_table_verdicts_name_the_separation():
                                 cell("iql", [58.0, 66, 55, 64, 61]), cell("cql", [70.0])])
     verdict = {c["other"]: c["verdict"] for c in comps}
     assert verdict["bc"].startswith("LaMo beats BC beyond the 95% interval")
+    assert verdict["bc"].endswith("Permutation test p = 0.062 (paired, 5 vs 5 seeds: the smallest p possible is 0.062).")
     assert "are not separated at this budget" in verdict["iql"]
     assert verdict["cql"] == "LaMo vs CQL: one seed, no interval."
     # the header says when cells ran with other library versions (a MuJoCo upgrade changes the data)

@@ -12,7 +12,7 @@ from .cell import read_results
 from .grid import Cell, Grid
 from .records import read_record
 
-__all__ = ["bootstrap_difference", "collect", "format_markdown", "mean_std", "run_summary", "table_rows"]
+__all__ = ["bootstrap_difference", "collect", "permutation_test", "format_markdown", "mean_std", "run_summary", "table_rows"]
 
 
 def run_summary(res: dict) -> dict[str, Any]:
@@ -68,6 +68,57 @@ def bootstrap_difference(a: dict[int, float], b: dict[int, float], *, n_boot: in
     lo, hi = np.quantile(boot, [(1 - level) / 2, (1 + level) / 2])
     return {"diff": diff, "low": float(lo), "high": float(hi), "level": level, "paired": paired,
             "n_a": len(a), "n_b": len(b), "n_boot": n_boot, "bootstrap_seed": seed}
+
+
+def permutation_test(a: dict[int, float], b: dict[int, float], *, n_resamples: int = 100_000,
+                     seed: int = 0) -> dict[str, Any]:
+    """Two-sided permutation test of mean(``a``) = mean(``b``), beside the bootstrap interval.
+
+    The percentile bootstrap under-covers with 3-5 seeds (3 paired seeds have 10 distinct resample
+    means), so a table should also say how surprising the gap is if the labels did not matter.
+    Paired (same seeds, as :func:`bootstrap_difference`): the signs of the per-seed differences
+    are flipped, all ``2^n`` ways when that is at most ``n_resamples``. Unpaired: the pooled scores
+    are split every ``C(n_a + n_b, n_a)`` way when that fits, else ``n_resamples`` seeded draws.
+    Returns ``p`` (the share of relabellings whose |mean difference| is at least the observed one)
+    and ``p_min``, the smallest ``p`` these seed counts allow at all (2 / 2^5 = 0.0625 for 5 paired
+    seeds: no 5-seed paired test reaches 0.05, whatever the scores)."""
+    import itertools
+
+    import numpy as np
+
+    if not a or not b:
+        raise ValueError("permutation_test needs at least one score on each side.")
+    paired = set(a) == set(b)
+    if paired:
+        d = np.array([a[s] - b[s] for s in sorted(a)])
+        n = len(d)
+        if 2 ** n <= n_resamples:
+            signs = np.array(list(itertools.product((1.0, -1.0), repeat=n)))
+            exact = True
+        else:
+            signs = np.random.default_rng(seed).choice((1.0, -1.0), size=(n_resamples, n))
+            exact = False
+        stats = np.abs((signs * d).mean(1))
+        observed = abs(float(d.mean()))
+    else:
+        xa, xb = np.array(list(a.values()), dtype=float), np.array(list(b.values()), dtype=float)
+        pooled, na = np.concatenate([xa, xb]), len(xa)
+        total = pooled.sum()
+        if math.comb(len(pooled), na) <= n_resamples:
+            picks = np.array([list(c) for c in itertools.combinations(range(len(pooled)), na)])
+            exact = True
+        else:
+            rng = np.random.default_rng(seed)
+            picks = np.argsort(rng.random((n_resamples, len(pooled))), axis=1)[:, :na]
+            exact = False
+        sa = pooled[picks].sum(1)
+        stats = np.abs(sa / na - (total - sa) / len(xb))
+        observed = abs(float(xa.mean() - xb.mean()))
+    tol = 1e-9 * max(1.0, observed)  # float noise must not drop the observed labelling itself
+    p = float((stats >= observed - tol).mean())
+    p_min = float((stats >= stats.max() - tol).mean())
+    return {"p": p, "p_min": p_min, "paired": paired, "exact": exact, "n_relabellings": int(len(stats)),
+            "permutation_seed": None if exact else seed}
 
 
 def collect(grid: Grid, cells: Iterable[Cell] | None = None) -> list[dict[str, Any]]:
