@@ -13,9 +13,11 @@ which ``--preset paper`` of the examples reads.
 """
 from __future__ import annotations
 
+import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
-__all__ = ["PaperHyperparameters", "Task", "TASKS", "default_dataset", "get_task", "known_tasks", "known_datasets"]
+__all__ = ["PaperHyperparameters", "Task", "TASKS", "default_dataset", "get_task", "parse_targets", "known_tasks", "known_datasets"]
 
 
 @dataclass(frozen=True)
@@ -260,6 +262,34 @@ def default_dataset(env: str) -> str:
         return get_task(env).dataset_names[0]
     except ValueError:
         return f"{env}-medium"
+
+
+def parse_targets(text: str | Sequence[float] | None, task: Task) -> list[float]:
+    """Parse ``--targets`` (torch-free: config validation calls it before any heavy import): raw returns (``"3600,1800"``), or one of the task's paper
+    target sets: ``"paper"`` (all; also ``None``/``""``), ``"paper-ends"`` (its highest
+    and lowest, what the short presets evaluate) or ``"paper-min"`` (its lowest)."""
+    key = "paper" if text is None else text.strip().lower() if isinstance(text, str) else None
+    if key in ("", "paper", "paper-ends", "paper-min"):
+        if not task.target_returns:
+            raise ValueError(f"Task {task.name!r} has no paper target returns; pass --targets, e.g. '3600,1800'.")
+        paper = sorted((float(t) for t in task.target_returns), reverse=True)
+        return {"paper-ends": [paper[0], paper[-1]], "paper-min": [paper[-1]]}.get(key, paper) if len(paper) > 1 \
+            else paper
+    if isinstance(text, str):
+        parts = [p.strip() for p in text.split(",")]
+        try:
+            values = [float(p) for p in parts]
+        except ValueError as err:
+            raise ValueError(
+                f"Malformed --targets {text!r}: expected comma-separated numbers (raw returns), e.g. '3600,1800'."
+            ) from err
+    else:
+        values = [float(v) for v in text]
+    if not values or any(not math.isfinite(v) for v in values):
+        raise ValueError(f"Malformed --targets {text!r}: expected finite numbers, e.g. '3600,1800'.")
+    if len(set(values)) != len(values):
+        raise ValueError(f"--targets {text!r} has duplicates.")
+    return values
 
 
 def known_tasks() -> list[str]:

@@ -42,7 +42,7 @@ from torchrl.envs import DoubleToFloat, DTypeCastTransform, GymWrapper, Parallel
 
 from ..modules.inference import LaMoInferenceWrapper
 from ..envs.atari import is_atari_env_id, make_gym_env
-from ..envs.tasks import Task, get_task
+from ..envs.tasks import Task, get_task, parse_targets  # noqa: F401 - re-exported (torchrl_lamo.evaluation)
 
 __all__ = ["Evaluator", "SeededReset", "episode_seeds", "make_eval_env", "parse_targets"]
 
@@ -74,34 +74,6 @@ def episode_seeds(seed: int, round_index: int, episodes: int) -> list[int]:
     """
     base = 1_000_000 * (int(seed) + 1) + int(round_index) * int(episodes)
     return [base + j for j in range(int(episodes))]
-
-
-def parse_targets(text: str | Sequence[float] | None, task: Task) -> list[float]:
-    """Parse ``--targets``: raw returns (``"3600,1800"``), or one of the task's paper
-    target sets: ``"paper"`` (all; also ``None``/``""``), ``"paper-ends"`` (its highest
-    and lowest, what the short presets evaluate) or ``"paper-min"`` (its lowest)."""
-    key = "paper" if text is None else text.strip().lower() if isinstance(text, str) else None
-    if key in ("", "paper", "paper-ends", "paper-min"):
-        if not task.target_returns:
-            raise ValueError(f"Task {task.name!r} has no paper target returns; pass --targets, e.g. '3600,1800'.")
-        paper = sorted((float(t) for t in task.target_returns), reverse=True)
-        return {"paper-ends": [paper[0], paper[-1]], "paper-min": [paper[-1]]}.get(key, paper) if len(paper) > 1 \
-            else paper
-    if isinstance(text, str):
-        parts = [p.strip() for p in text.split(",")]
-        try:
-            values = [float(p) for p in parts]
-        except ValueError as err:
-            raise ValueError(
-                f"Malformed --targets {text!r}: expected comma-separated numbers (raw returns), e.g. '3600,1800'."
-            ) from err
-    else:
-        values = [float(v) for v in text]
-    if not values or any(not math.isfinite(v) for v in values):
-        raise ValueError(f"Malformed --targets {text!r}: expected finite numbers, e.g. '3600,1800'.")
-    if len(set(values)) != len(values):
-        raise ValueError(f"--targets {text!r} has duplicates.")
-    return values
 
 
 def _make_sub_env(env_id: str, seed_table: list, index: int) -> TransformedEnv:

@@ -130,14 +130,12 @@ class BaseConfig:
         _check(self.grad_clip >= 0, "grad_clip", self.grad_clip, "must be >= 0 (0: no clipping)")
         if not str(self.targets).strip():
             raise UsageError("--targets '': give raw returns such as '3600,1800', or paper / paper-ends / paper-min.")
-        from ..envs.tasks import get_task
+        from ..envs.tasks import get_task, parse_targets
 
         try:
             task = get_task(self.env)
         except ValueError as err:
             raise UsageError(f"--env {self.env}: {err}") from None
-        from ..evaluation.evaluator import parse_targets  # imports torch: after --help
-
         try:
             parse_targets(self.targets, task)
         except ValueError as err:
