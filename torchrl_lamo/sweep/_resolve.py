@@ -10,8 +10,8 @@ writes one JSON line per request, in order, to stdout:
     {"i": 1, "error": "one line"}
 
 ``defaults`` are the config dataclass's own field defaults (a field added after a record was
-made matches when it holds its default). One process serves every script of a grid, so torch
-and transformers are imported once (seconds), not once per cell. Anything else a script prints
+made matches when it holds its default). One process serves every script of a grid, so each
+script and its imports load once, not once per cell. Anything else a script prints
 goes to stderr; a script that does not stop at ``--print-config`` is an error (it was given a
 throwaway ``--out``, so it cannot touch a real run folder).
 """

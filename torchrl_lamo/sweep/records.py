@@ -19,8 +19,8 @@ both
 A record that does not match is stale: the sweep says so in one line, runs the cell again and
 replaces the record when the new run finishes; ``--collect`` does not read it. The configs are
 resolved once per grid (one :class:`Grid` object, i.e. one sweep invocation) for every cell
-with a record, by one ``python -m torchrl_lamo.sweep._resolve`` subprocess (torch is imported
-once: seconds); a script that cannot resolve (a usage error) leaves its records unmatched.
+with a record, by one ``python -m torchrl_lamo.sweep._resolve`` subprocess (each script is
+imported once; parsing imports no torch: ~2 s for 80 cells); a script that cannot resolve (a usage error) leaves its records unmatched.
 """
 
 from __future__ import annotations
