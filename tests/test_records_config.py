@@ -231,3 +231,22 @@ def test_a_script_that_cannot_resolve_leaves_its_record_unmatched(tmp_path, caps
     out = capsys.readouterr().out
     assert "[sweep] record of tiny hopper r=1 s=0 cannot be checked (tiny.py --print-config: --steps 0: must be " \
            ">= 1.); the cell runs again" in out
+
+
+def test_a_finished_run_folder_with_another_config_is_kept_and_named(tmp_path, capsys, resolve_in_process):
+    script = _tiny(tmp_path / "s")
+    grid, _, _ = _record_and_forget(tmp_path, script)  # its run folder (tmp_path/runs) is finished
+    run_file = tmp_path / "runs" / "tiny" / "hopper-r1-s0" / "results.json"
+    before = run_file.read_bytes()
+    capsys.readouterr()
+    same = main([str(grid), "--dry-run"])
+    assert [c["status"] for c in same["cells"]] == ["skipped"] and "another config" not in capsys.readouterr().out
+
+    _tiny(tmp_path / "s", {**PRESETS, "cpu": {**PRESETS["cpu"], "steps": 1500}})
+    kept = main([str(grid)])  # a real sweep: the user's run folder is neither rerun nor touched
+    assert [(c["status"], c["score"]) for c in kept["cells"]] == [("skipped", 400.0)]
+    assert run_file.read_bytes() == before
+    (line,) = [ln for ln in capsys.readouterr().out.splitlines() if "another config" in ln]
+    assert line.startswith("[sweep] run folder of tiny hopper r=1 s=0 finished with another config than the grid "
+                           "gives now (steps 400 -> 1500); kept and counted as finished: move ")
+    assert line.endswith("aside (or set another out) to run it again")

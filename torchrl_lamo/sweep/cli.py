@@ -32,7 +32,7 @@ from .._utils.io import atomic_write_bytes, atomic_write_json
 from .cell import attempt_records, cell_command, cell_state
 from .engines import ENGINES
 from .grid import Cell, Grid, load_grid
-from .records import read_record, sync_record
+from .records import read_record, stale_run_note, sync_record
 from .table import collect, format_markdown, table_rows
 
 __all__ = ["main", "run_sweep", "summary_paths"]
@@ -102,7 +102,12 @@ def run_sweep(grid: Grid, *, engine: str = "local", dry_run: bool = False, colle
     status: dict[str, str] = {}
     for c in cells:
         state = cell_state(grid.run_dir(c))
-        if state == "finished" or read_record(grid, c) is not None:
+        if state == "finished":
+            status[c.key] = "skipped"
+            note = stale_run_note(grid, c)
+            if note:
+                print(note, flush=True)
+        elif read_record(grid, c) is not None:
             status[c.key] = "skipped"
         elif collect_only:
             status[c.key] = "not run (--collect)"

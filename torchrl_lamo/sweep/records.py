@@ -42,7 +42,7 @@ from ..trainer.config import _NOT_SAVED, SESSION_FIELDS
 from .grid import Cell, Grid
 
 __all__ = ["FORMAT", "NOT_COMPARED", "cell_signature", "config_diff", "read_record", "record_path", "resolve_configs",
-           "sync_record"]
+           "stale_run_note", "sync_record"]
 
 FORMAT = 1
 DROPPED = ("train_log",)  # per-step losses: in the run folder's results.json and log.csv
@@ -239,15 +239,42 @@ def _load_record(grid: Grid, cell: Cell) -> dict[str, Any] | None:
 
 def _config_now(grid: Grid, cell: Cell) -> dict[str, Any]:
     """The config ``cell`` resolves to now; on the first call for a grid, every cell of it with a
-    record is resolved at once (one subprocess), later misses one by one."""
+    record or a finished run folder is resolved at once (one subprocess), later misses one by one."""
     state = _resolved_for(grid)
     with state.lock:
         if cell.key not in state.configs:
-            todo = [c for c in grid.cells() if c.key not in state.configs and _load_record(grid, c) is not None]
+            todo = [c for c in grid.cells() if c.key not in state.configs and (
+                _load_record(grid, c) is not None or _finished_run(grid, c) is not None)]
             if cell not in todo:
                 todo.append(cell)
             state.configs.update(resolve_configs(grid, todo))
         return state.configs[cell.key]
+
+
+def _finished_run(grid: Grid, cell: Cell) -> dict[str, Any] | None:
+    from .cell import read_results
+
+    res = read_results(grid.run_dir(cell))
+    return res if res is not None and res.get("finished") else None
+
+
+def stale_run_note(grid: Grid, cell: Cell) -> str | None:
+    """One line when the cell's finished run folder ran with another config than the grid gives
+    it now (flags or preset changed since), else None. The sweep still counts it as finished:
+    a run folder is the user's, never deleted or overwritten; the line says how to rerun it."""
+    res = _finished_run(grid, cell)
+    if res is None or not isinstance(res.get("config"), dict):
+        return None
+    now = _config_now(grid, cell)
+    if "error" in now:
+        return None  # the cell's record (if any) reports it; a run folder is not judged on an error
+    diff = config_diff(now["config"], res["config"], now.get("defaults"))
+    if not diff:
+        return None
+    shown = ", ".join(f"{k} {_show(a)} -> {_show(b)}" for k, a, b in diff[:3])
+    more = f" (+{len(diff) - 3} more)" if len(diff) > 3 else ""
+    return (f"[sweep] run folder of {cell.label()} finished with another config than the grid gives now ({shown}{more});"
+            f" kept and counted as finished: move {grid.run_dir(cell)} aside (or set another out) to run it again")
 
 
 def _say_once(grid: Grid, cell: Cell, line: str) -> None:
