@@ -217,6 +217,28 @@ def same_run(got: dict, ref: dict) -> str | None:
     return None
 
 
+def csv_logs(out: Path) -> dict:
+    """``{relative path: text}`` of a run's CSV scalar files (``logs/<name>/scalars/**.csv``)."""
+    return {str(p.relative_to(out)): p.read_text() for p in sorted(Path(out).glob("logs/*/scalars/**/*.csv"))}
+
+
+def same_logs(out: Path, ref_out: Path) -> str | None:
+    """``None`` when a resumed run's CSV logs equal the unbroken run's, row for row (the steps a
+    resume trains again are cut from the files first, so none is repeated)."""
+    got, ref = csv_logs(out), csv_logs(ref_out)
+    if not ref:
+        return "the unbroken run wrote no CSV logs"
+    if got.keys() != ref.keys():
+        return f"CSV files differ: {sorted(got.keys() ^ ref.keys())}"
+    for k in ref:
+        if got[k] != ref[k]:
+            a, b = got[k].splitlines(), ref[k].splitlines()
+            i = next((i for i, (x, y) in enumerate(zip(a, b)) if x != y), min(len(a), len(b)))
+            return (f"{k} differs first at row {i}: resumed {a[i] if i < len(a) else None!r} vs unbroken "
+                    f"{b[i] if i < len(b) else None!r} ({len(a)} vs {len(b)} rows)")
+    return None
+
+
 def tree(folder: Path) -> dict:
     """``{relative path: sha1}`` of the files under ``folder`` (the lock file's pid aside)."""
     return {str(p.relative_to(folder)): ("lock" if p.name == ".lock" else hashlib.sha1(p.read_bytes()).hexdigest())
@@ -586,6 +608,8 @@ def test_lamo_exact_resume_after_signals_at_random_points(jobs):
     assert job["final"].rc == 0, f"{ctx}\n{job['final'].describe()}"
     diff = same_run(results(job["out"]), _get(jobs, "ref_lamo")[1])
     assert diff is None, f"{ctx}: {diff}"
+    logs = same_logs(job["out"], _get(jobs, "ref_lamo")[0])  # no step's rows repeated
+    assert logs is None, f"{ctx}: {logs}"
 
 
 @pytest.mark.parametrize("name", ["dt", "bc"])
@@ -611,6 +635,8 @@ def test_signal_during_evaluation_stops_at_once_and_resume_redoes_it(jobs):
     assert [e["step"] for e in got["evals"]][:2] == [4, 4], ctx  # redone, once per target
     diff = same_run(got, _get(jobs, "ref_lamo_eval")[1])
     assert diff is None, f"{ctx}: {diff}"
+    logs = same_logs(job["out"], _get(jobs, "ref_lamo_eval")[0])  # the step-4 evaluation's rows: once
+    assert logs is None, f"{ctx}: {logs}"
 
 
 def test_double_sigint_stops_at_once_and_resume_equals_unbroken(jobs):
@@ -640,6 +666,8 @@ def test_kill9_then_resume_equals_unbroken(jobs):
     assert job["final"].rc == 0, f"{ctx}\n{job['final'].describe()}"
     diff = same_run(results(job["out"]), _get(jobs, "ref_lamo")[1])
     assert diff is None, f"{ctx}: {diff}"
+    logs = same_logs(job["out"], _get(jobs, "ref_lamo")[0])  # rows after the checkpoint cut, a cut line too
+    assert logs is None, f"{ctx}: {logs}"
 
 
 @pytest.mark.parametrize("cut", ["before-state", "before-promote"])
@@ -786,3 +814,30 @@ def test_existing_run_folders(jobs):
     assert got["overwrite"].rc == 0, got["overwrite"].describe()
     new = got["overwritten"]
     assert new["finished"] and new["train"]["steps"] == 2 and [e["step"] for e in new["evals"]][-1] == 2
+
+
+def test_trim_csv_scalars_cuts_what_a_resume_logs_again(tmp_path):
+    """The rule a resume applies to the CSV logs: rows after the checkpoint's step, the step's own
+    evaluation rows unless that evaluation was saved, and a line cut by kill -9."""
+    from torchrl.record.loggers.csv import CSVLogger
+
+    from torchrl_lamo._utils.loggers import make_logger, trim_csv_scalars
+
+    logger = make_logger("csv", tmp_path, "run")
+    assert isinstance(logger, CSVLogger)
+    for step in range(1, 7):
+        logger.log_scalar("train/loss", 1.0 / step, step=step)
+    for step in (3, 6):
+        logger.log_scalar("eval/target_1", float(step), step=step)
+    scalars = Path(logger.experiment.log_dir) / "scalars"
+    with open(scalars / "train" / "loss.csv", "a") as f:
+        f.write("7,0.14")  # kill -9 in the middle of a row
+    logger.experiment.files.clear()  # (a new process: nothing open)
+    assert trim_csv_scalars(logger, 6, evaluated_at_step=False) == 2  # the cut row, eval at 6
+    assert (scalars / "train" / "loss.csv").read_text() == "".join(f"{s},{1.0 / s}\n" for s in range(1, 7))
+    assert (scalars / "eval" / "target_1.csv").read_text() == "3,3.0\n"
+    assert trim_csv_scalars(logger, 3, evaluated_at_step=True) == 3  # train 4-6; eval at 3 was saved: kept
+    assert (scalars / "eval" / "target_1.csv").read_text() == "3,3.0\n"
+    assert trim_csv_scalars(logger, 3, evaluated_at_step=True) == 0  # nothing left to cut: files untouched
+    assert not [p for p in scalars.rglob("*") if ".tmp-" in p.name]
+    assert trim_csv_scalars(None, 3, True) == 0

@@ -30,6 +30,7 @@ import torch
 from .._utils.distributed import DistInfo
 from .._utils.rng import rng_state, set_rng_state
 from ..modules.sharding import full_tensors, like_parameters, shard_optimizer_state_like_parameters
+from .._utils.loggers import trim_csv_scalars
 from .config import TrainingInterrupted
 from .run_dir import CURVE, RunDir
 from .scoring import paper_score, plot_curve
@@ -355,6 +356,10 @@ class OfflineTrainer:
                 v.load_state_dict(streams["stateful"][k])
             set_rng_state(streams["rng"])
         self.state = TrainState(**json.loads(saved["train_state_json"]))
+        if self.dist.is_main and self.logger is not None:
+            # The steps after this checkpoint are trained (and logged) again: cut their old rows.
+            st = self.state
+            trim_csv_scalars(self.logger, st.step, any(e["step"] == st.step for e in st.evals))
 
     # ------------------------------------------------------------------ signals
     def _install_signal_handlers(self) -> dict:
