@@ -51,6 +51,8 @@ BASE_PRESETS = {
 ATARI = {"paper": dict(eval_max_steps=27_000),
          "cpu": dict(steps=1500, eval_every=1500, eval_episodes=3, eval_max_steps=2500),
          "smoke": {}}
+# On Kitchen, offline_lamo.py's Kitchen cpu budget (2,000 steps, evaluated every 250).
+KITCHEN = {"paper": {}, "cpu": dict(steps=2000, eval_every=250), "smoke": {}}
 
 
 def _by_task(name: str):
@@ -58,10 +60,10 @@ def _by_task(name: str):
         from torchrl_lamo.envs.tasks import get_task
 
         try:
-            atari = get_task(env).is_atari
+            task = get_task(env)
         except ValueError:
-            atari = False  # validation reports the unknown env
-        return {**BASE_PRESETS[name], **(ATARI[name] if atari else {})}
+            return dict(BASE_PRESETS[name])  # validation reports the unknown env
+        return {**BASE_PRESETS[name], **(ATARI[name] if task.is_atari else KITCHEN[name] if task.is_kitchen else {})}
     return preset
 
 

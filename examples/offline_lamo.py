@@ -115,22 +115,22 @@ PRESETS = {
 
 
 class _ByTask(dict):
-    """A preset (its MuJoCo values, readable as a dict) with overrides for the Atari tasks: parse_config
-    calls it with --env. docs/atari.md."""
+    """A preset (its MuJoCo values, readable as a dict) with overrides for the Atari and the Kitchen
+    tasks: parse_config calls it with --env. docs/atari.md, docs/kitchen.md."""
 
-    def __init__(self, base, atari: dict):
+    def __init__(self, base, atari: dict, kitchen: dict | None = None):
         super().__init__(base if isinstance(base, dict) else {})
-        self.base, self.atari = base, atari
+        self.base, self.atari, self.kitchen = base, atari, kitchen or {}
 
     def __call__(self, env: str, ratio: float | None = None) -> dict:
         from torchrl_lamo.envs.tasks import get_task
 
         values = self.base(env, ratio) if callable(self.base) and not isinstance(self.base, dict) else dict(self)
         try:
-            atari = get_task(env).is_atari
+            task = get_task(env)
         except ValueError:
-            atari = False  # validation reports the unknown env
-        return {**values, **(self.atari if atari else {})}
+            return values  # validation reports the unknown env
+        return {**values, **(self.atari if task.is_atari else self.kitchen if task.is_kitchen else {})}
 
 
 # Atari (breakout, qbert, pong): the paper preset's row already holds the game's lr, weight decay, K=30,
@@ -139,9 +139,12 @@ class _ByTask(dict):
 # docs/atari.md), 50K generated transitions, one evaluation capped at 2,500 steps (a policy that never
 # serves would otherwise run 27,000).
 PRESETS["paper"] = _ByTask(PRESETS["paper"], atari=dict(eval_max_steps=27_000))
+# Kitchen (cpu preset): 2,000 steps evaluated every 250; at the MuJoCo 400 steps no method completed a
+# subtask on the scripted kitchen-partial (benchmarks/grids/cpu_kitchen.yaml, docs/kitchen.md).
+KITCHEN_CPU = dict(steps=2000, eval_every=250)
 PRESETS["cpu"] = _ByTask(PRESETS["cpu"], atari=dict(
     context_len=8, batch_size=16, lr=1e-3, weight_decay=1e-2, lora_rank=32, steps=1500, warmup_steps=50,
-    eval_every=1500, eval_episodes=3, eval_max_steps=2500, generate_transitions=50_000))
+    eval_every=1500, eval_episodes=3, eval_max_steps=2500, generate_transitions=50_000), kitchen=KITCHEN_CPU)
 PRESETS["smoke"] = _ByTask(PRESETS["smoke"], atari=dict(eval_max_steps=30))
 
 # The paper's ablations, each one flag away from LaMo at any budget (--preset X --ablation Y).

@@ -321,3 +321,27 @@ def test_paper_preset_takes_gpt2_medium_where_the_paper_did():
     assert backbone("--env", "kitchen-partial", "--ratio", "0.1") == backbone("--env", "kitchen-complete") == "gpt2"
     assert backbone("--env", "hopper", "--ratio", "1") == "gpt2"
     assert backbone("--env", "kitchen-partial", "--ratio", "1", "--backbone", "gpt2") == "gpt2"  # a flag wins
+
+
+def test_cpu_preset_gives_kitchen_its_longer_budget():
+    """At the MuJoCo cpu budget (400 steps) no method completed a subtask: LaMo, the paper's DT
+    and BC get 2,000 steps evaluated every 250 on Kitchen; other tasks keep theirs."""
+    from _tiny_minari import load_example
+
+    from torchrl_lamo.trainer.config import parse_config
+
+    for name in ("offline_lamo", "offline_bc"):
+        mod = load_example(name)
+        kw = {"ablations": mod.ABLATIONS} if hasattr(mod, "ABLATIONS") else {}
+
+        def budget(*argv):
+            cfg = parse_config(mod.Config, mod.PRESETS, ["--preset", "cpu", *argv], **kw)
+            return cfg.steps, cfg.eval_every
+
+        assert budget("--env", "kitchen-partial") == budget("--env", "kitchen-complete") == (2000, 250), name
+        assert budget("--env", "hopper") == (400, 200), name
+        assert budget("--env", "kitchen-partial", "--steps", "600") == (600, 250), name  # a flag wins
+    lamo = load_example("offline_lamo")
+    dt = parse_config(lamo.Config, lamo.PRESETS, ["--preset", "cpu", "--env", "kitchen-mixed", "--ablation",
+                                                  "dt-paper"], ablations=lamo.ABLATIONS)
+    assert (dt.steps, dt.eval_every, dt.backbone) == (2000, 250, "dt-paper")
