@@ -37,3 +37,13 @@ def test_names_and_errors():
         get_task("ant-expert")
     with pytest.raises(dataclasses.FrozenInstanceError):
         get_task("hopper").return_scale = 1.0
+
+
+def test_env_flag_help_names_every_task():
+    import dataclasses
+
+    from torchrl_lamo.envs import known_tasks
+    from torchrl_lamo.trainer.config import BaseConfig
+
+    text = next(f for f in dataclasses.fields(BaseConfig) if f.name == "env").metadata["help"]
+    assert [t for t in known_tasks() if t.split("-")[-1] not in text] == []  # kitchen-x: "-partial" etc.

@@ -56,7 +56,9 @@ class BaseConfig:
     """Fields shared by every offline trainer of ``examples/``."""
 
     # task and data
-    env: str = field(default="hopper", metadata={"help": "task: hopper, halfcheetah or walker2d"})
+    env: str = field(default="hopper", metadata={
+        "help": "task: hopper, halfcheetah, walker2d (MuJoCo), reacher2d, kitchen-complete / -partial / -mixed, "
+                "breakout, qbert, pong (Atari)"})
     dataset: str | None = field(default=None, metadata={"help": "dataset name, Minari id or path (default <env>-medium)"})
     ratio: float = field(default=1.0, metadata={"help": "fraction of whole trajectories kept, in (0, 1]"})
     seed: int = field(default=0, metadata={"help": "seed of subsampling, sampler, init, dropout and eval episodes"})
