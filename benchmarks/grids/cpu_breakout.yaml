@@ -5,7 +5,7 @@
 # DTLoss/OnlineDTLoss regress continuous actions (no discrete head), so it cannot run Atari as is.
 #
 # Budget: the Atari cpu preset (1,500 steps, K=8, batch 16, one evaluation of 3 episodes per target at
-# the end, capped at 2,500 agent steps); LaMo ~11.5 min a run on an idle 2-core Xeon, ~16 min on a
+# the end, capped at 2,500 agent steps); LaMo ~11.5 min a run on a 2-core Xeon (load 4-6), ~16 min on a
 # loaded AMD EPYC. BC takes the same step and evaluation budget (offline_bc.py's Atari presets).
 #
 #   python -m torchrl_lamo.sweep benchmarks/grids/cpu_breakout.yaml

@@ -10,14 +10,15 @@
 # Budget per run (2-core Xeon, measured on the 400-step cpu preset: LaMo trains at 0.2-0.4 s/step):
 #   LaMo-family and both DTs, BC: 2,000 steps, evaluated every 250 (5 episodes per target, both paper
 #   extreme targets), score = mean over the evaluations in the last 20% (steps 1,750 and 2,000);
-#   LaMo ~10 minutes a run including its evaluations;
+#   LaMo ~10 minutes a run including its evaluations (Xeon; 19-23 min on the 2-core AMD EPYC with two
+#   cells at once);
 #   IQL and TD3+BC: their cpu preset's 5,000 steps; CQL: its cpu preset's 1,000 (cheap networks,
 #   their usual larger step counts would still be cheap; CQL's sampled actions cost ~10x IQL's).
 #
 # Resumable in chunks over several sessions and machines: every finished cell is skipped on a re-run,
 # a cut one resumes from its checkpoint, and each finished cell's results are copied to `records`
 # (tracked in git), so a fresh checkout skips them too. Each run takes one thread; two at once on
-# 2 cores (~3 h in all for 80 cells):
+# 2 cores (~3-4 h in all for 80 cells on the Xeon, ~6-7 h on the AMD EPYC):
 #   python -m torchrl_lamo.sweep benchmarks/grids/cpu_comparison.yaml --max-concurrent 2 --time-budget 3000
 #   python benchmarks/scores.py --grid benchmarks/grids/cpu_comparison.yaml --collect \
 #       --out-prefix benchmarks/results/scores_cpu_comparison   # the table, 95% bootstrap intervals of LaMo minus each
