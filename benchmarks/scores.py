@@ -86,8 +86,14 @@ PAPER = {
     ("walker2d", 0.01): dict(LaMo=74.5, DT=38.9, CQL=69.7, IQL=44.5, BC=65.3),
     ("walker2d", 0.1): dict(LaMo=70.4, DT=70.2, CQL=75.2, IQL=69.5, BC=66.7),
     ("walker2d", 1.0): dict(LaMo=73.3, DT=70.2, CQL=81.1, IQL=81.0, BC=57.5),
-    # Sparse-reward and Atari (LAMO_FACTS.md: LaMo / DT only; Atari normalised by the DQN random/expert).
+    # Sparse-reward and Atari (LAMO_FACTS.md and issue 14: LaMo / DT only; Atari normalised by the DQN
+    # random/expert). Kitchen's are on D4RL's human data; a score on the scripted local data is not comparable.
     ("reacher2d", 1.0): dict(LaMo=33.0, DT=22.8),
+    ("reacher2d", 0.1): dict(LaMo=12.4, DT=2.3),
+    ("kitchen-partial", 1.0): dict(LaMo=46.6, DT=33.8),
+    ("kitchen-partial", 0.01): dict(LaMo=11.6, DT=0.9),
+    ("kitchen-complete", 1.0): dict(LaMo=64.2, DT=52.8),
+    ("kitchen-complete", 0.3): dict(LaMo=45.9, DT=31.5),
     ("breakout", 1.0): dict(LaMo=473.4, DT=402.8),
     ("breakout", 0.1): dict(LaMo=136.9, DT=45.0),
     ("qbert", 1.0): dict(LaMo=79.0, DT=28.9),
