@@ -280,8 +280,9 @@ def write_markdown(result: dict, path: Path) -> None:
         f"- budget: every algorithm runs its script's `{result['preset']}` preset (same data, sampler, evaluator); "
         "score = the paper's rule (mean D4RL-normalised score over the evaluations in the last 20% of training, "
         "best target return), mean +/- std over seeds (population std).",
-        "- paper: LaMo (ICLR 2024) Table, MuJoCo medium, GPT-2 small, 100K steps; both of our DT rows are compared "
-        "with the paper's DT column.",
+        "- paper: LaMo (ICLR 2024) tables, on D4RL's data (MuJoCo medium, Kitchen) or the paper's own (Reacher2d, "
+        "Atari), GPT-2, the paper's step counts (MuJoCo/Kitchen 100K); both of our DT rows are compared with the "
+        "paper's DT column.",
         "",
         "| task | ratio | algorithm | ours (mean +/- std) | seeds | paper |",
         "|---|---|---|---|---|---|",
@@ -325,7 +326,7 @@ def plot(result: dict, path: Path) -> None:
     cs = result["cells"]
     groups = sorted({(c["task"], c["ratio"]) for c in cs})
     algos = [a for a in ALGOS if any(c["algo"] == a for c in cs)]
-    fig, ax = plt.subplots(figsize=(max(5, 2.2 * len(groups) * max(1, len(algos)) / 2), 4))
+    fig, ax = plt.subplots(figsize=(max(5, 2.2 * len(groups) * max(1, len(algos)) / 2), 4.8))
     width = 0.8 / max(1, len(algos))
     for j, algo in enumerate(algos):
         xs, ys, es, ps = [], [], [], []
@@ -344,14 +345,16 @@ def plot(result: dict, path: Path) -> None:
     pr = {(c["task"], c["ratio"]): c.get("paper_ratio", c["ratio"]) for c in cs}
     ax.set_xticklabels([f"{t}\nratio {r:g}" + (f" (paper {pr[(t, r)]:g})" if pr[(t, r)] != r else "")
                         for t, r in groups])
-    ax.set_ylabel("D4RL-normalised score")
-    ax.set_title(f"LaMo vs DT vs BC ({result['preset']} preset; black: paper)")
+    ax.set_ylabel("normalised score")
+    ax.set_title(f"LaMo and baselines, {result['preset']} preset\n(bars: mean +/- std over seeds; black: paper)",
+                 fontsize=10)
     ax.axhline(0, color="grey", lw=0.5)
     top = max([c["mean"] + c["std"] for c in cs] + [c["paper"] or 0 for c in cs] + [1.0])
-    ax.set_ylim(top=top * 1.35)
-    ax.legend(fontsize=8, loc="upper center", ncol=3)
+    ax.set_ylim(top=top * 1.1)
+    # below the axes: inside, it covered the tallest bars and the paper's marks
+    ax.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.22), ncol=3, frameon=False)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    fig.savefig(path, dpi=120, bbox_inches="tight")  # the legend sits below the axes
     plt.close(fig)
 
 
