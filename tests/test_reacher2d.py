@@ -218,3 +218,26 @@ def test_committed_medium_policy():
     assert pol.net[0][0].in_features == 12
     rets = evaluate_policy(pol, ENV_ID, num_episodes=20, seed=0)
     assert 10 < rets.mean() < 80 and rets.max() <= 100
+
+
+def test_lamo_smoke_command_generates_its_data_and_scores(monkeypatch, tmp_path):
+    """The issue's command, `offline_lamo.py --preset smoke --env reacher2d --generate-transitions
+    2000 --out DIR`, in a fresh data root: it generates the sized dataset from the committed policy,
+    trains, evaluates with Reacher2d's normalisation (score = return) and writes its run folder."""
+    import json
+
+    from _tiny_minari import load_example
+
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    monkeypatch.setenv("TORCHRL_LAMO_CACHE", str(tmp_path / "cache"))
+    out = tmp_path / "run"
+    res = load_example("offline_lamo").main(["--preset", "smoke", "--env", "reacher2d", "--generate-transitions",
+                                             "2000", "--threads", "1", "--no-progress", "--out", str(out)])
+    on_disk = json.loads((out / "results.json").read_text())
+    assert res["finished"] and on_disk["finished"] and (out / "curve.png").exists()
+    assert on_disk["dataset"]["resolved"] == "torchrl_lamo/reacher2d/medium-2k-seed0-v0"
+    assert on_disk["dataset"]["generated_this_run"] is True
+    assert on_disk["dataset"]["source_num_transitions"] == 2000 and on_disk["dataset"]["num_trajectories"] == 20
+    assert {e["target_return"] for e in on_disk["evals"]} == {76.0, 40.0}  # paper-ends
+    for e in on_disk["evals"]:
+        assert e["normalized_score"] == pytest.approx(e["mean_return"])  # ref 0..100
