@@ -241,3 +241,32 @@ def test_lamo_smoke_command_generates_its_data_and_scores(monkeypatch, tmp_path)
     assert {e["target_return"] for e in on_disk["evals"]} == {76.0, 40.0}  # paper-ends
     for e in on_disk["evals"]:
         assert e["normalized_score"] == pytest.approx(e["mean_return"])  # ref 0..100
+
+
+def test_evaluator_returns_equal_a_plain_gymnasium_replay():
+    """The batched evaluator on Reacher2d: each episode's return, length (the 100-step limit) and
+    observations equal a plain gymnasium loop stepping the same actions from the same reset seed."""
+    from torchrl_lamo import LaMoActor
+    from torchrl_lamo.evaluation import Evaluator, episode_seeds
+
+    torch.manual_seed(0)
+    actor = LaMoActor.from_pretrained("gpt2-tiny", obs_dim=12, act_dim=2, pretrained=False, seed=0)
+    ev = Evaluator("reacher2d", targets=[76.0, 40.0], episodes=2, context_len=5, obs_loc=torch.zeros(12),
+                   obs_scale=torch.ones(12), seed=4)
+    results, td = ev.evaluate(actor, round_index=1, return_rollout=True)
+    ev.close()
+    env = gym.make(ENV_ID)
+    for t, target in enumerate((76.0, 40.0)):
+        assert results[t]["target_return"] == target
+        for j, seed in enumerate(episode_seeds(4, 1, 2)):
+            row, i = results[t]["episodes"][j], t * 2 + j  # target-major env order
+            assert row["seed"] == seed and row["length"] == 100
+            obs, _ = env.reset(seed=seed)
+            total, seen = 0.0, [obs]
+            for a in td["action"][i, :100].numpy():
+                obs, r, term, trunc, _ = env.step(a)
+                total, seen = total + r, seen + [obs]
+            assert trunc and not term and row["return"] == pytest.approx(total)
+            assert row["normalized_score"] == pytest.approx(total)  # ref 0..100
+            np.testing.assert_allclose(td["observation"][i].numpy(), np.stack(seen[:100]), rtol=1e-5, atol=1e-5)
+    env.close()
