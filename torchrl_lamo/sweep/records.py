@@ -149,6 +149,12 @@ def _show(value: Any) -> str:
     return repr(value) if value is _ABSENT else (value if isinstance(value, str) else json.dumps(value))
 
 
+def _diff_text(diff: list[tuple[str, Any, Any]]) -> str:
+    """``steps 400 -> 1500, lr ... (+2 more)``: the first three differing fields of a stale config."""
+    shown = ", ".join(f"{k} {_show(a)} -> {_show(b)}" for k, a, b in diff[:3])
+    return shown + (f" (+{len(diff) - 3} more)" if len(diff) > 3 else "")
+
+
 class _Resolved:
     """The configs the cells of one grid resolve to now, computed once (per Grid object)."""
 
@@ -271,9 +277,7 @@ def stale_run_note(grid: Grid, cell: Cell) -> str | None:
     diff = config_diff(now["config"], res["config"], now.get("defaults"))
     if not diff:
         return None
-    shown = ", ".join(f"{k} {_show(a)} -> {_show(b)}" for k, a, b in diff[:3])
-    more = f" (+{len(diff) - 3} more)" if len(diff) > 3 else ""
-    return (f"[sweep] run folder of {cell.label()} finished with another config than the grid gives now ({shown}{more});"
+    return (f"[sweep] run folder of {cell.label()} finished with another config than the grid gives now ({_diff_text(diff)});"
             f" kept and counted as finished: move {grid.run_dir(cell)} aside (or set another out) to run it again")
 
 
@@ -300,9 +304,7 @@ def read_record(grid: Grid, cell: Cell) -> dict[str, Any] | None:
     recorded = rec["results"].get("config")
     diff = config_diff(now["config"], recorded if isinstance(recorded, dict) else {}, now.get("defaults"))
     if diff:
-        shown = ", ".join(f"{k} {_show(a)} -> {_show(b)}" for k, a, b in diff[:3])
-        more = f" (+{len(diff) - 3} more)" if len(diff) > 3 else ""
-        _say_once(grid, cell, f"[sweep] record of {cell.label()} is stale: {shown}{more}; the cell runs again")
+        _say_once(grid, cell, f"[sweep] record of {cell.label()} is stale: {_diff_text(diff)}; the cell runs again")
         return None
     return rec
 
