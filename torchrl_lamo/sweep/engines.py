@@ -26,7 +26,8 @@ from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 from .._utils.errors import UsageError
-from .cell import PACKAGE_PARENT, CellFailed, run_attempt, stop_live
+from .budget import expected_wall_s
+from .cell import PACKAGE_PARENT, CellFailed, cell_state, run_attempt, stop_live
 from .grid import Cell, Grid
 
 __all__ = ["ENGINES", "connect_ray", "run_local", "run_ray", "run_submitit"]
@@ -67,7 +68,8 @@ def cpu_use_note(grid: Grid, cells: Sequence[Cell], max_concurrent: int, cores: 
 
 def run_local(grid: Grid, cells: Sequence[Cell], *, sweep_id: str, on_event: Event, max_concurrent: int = 1,
               time_budget_s: float | None = None, **_: Any) -> dict[str, str]:
-    """Cells on this machine, ``max_concurrent`` at a time; no new cell after ``time_budget_s``."""
+    """Cells on this machine, ``max_concurrent`` at a time; no new cell after ``time_budget_s``,
+    nor a new one that its method's finished cells say would run past it (:mod:`.budget`)."""
     note = cpu_use_note(grid, cells, max_concurrent, _cores())
     if note:
         print(note, file=sys.stderr, flush=True)
@@ -75,8 +77,18 @@ def run_local(grid: Grid, cells: Sequence[Cell], *, sweep_id: str, on_event: Eve
     lock = threading.Lock()
 
     def attempts(cell: Cell) -> str:
-        if time_budget_s is not None and time.perf_counter() - t0 > time_budget_s:
-            return "not run (time budget)"
+        if time_budget_s is not None:
+            left = time_budget_s - (time.perf_counter() - t0)
+            if left <= 0:
+                return "not run (time budget)"
+            # A cell that would run past the budget is left for the next sweep, and the worker
+            # takes the next cell (maybe a shorter method's): cut at a session's end, it would
+            # keep its checkpoint only in a run folder that a fresh machine does not have.
+            # (A cell with a checkpoint resumes, shorter than a whole one: it starts while time is left.)
+            resumes = cell_state(grid.run_dir(cell)) == "checkpoint"
+            expected = None if resumes else expected_wall_s(grid, cell)
+            if expected is not None and expected > left:
+                return f"not run (time budget: ~{expected:.0f} s expected, {left:.0f} s left)"
         for attempt in range(grid.retries + 1):
             with lock:
                 on_event(cell, "start", {"attempt": attempt + 1})

@@ -1,0 +1,58 @@
+"""How long a cell is expected to take, from the cells of its method that already finished.
+
+The local engine's ``--time-budget`` uses it so that a sweep near its end does not start a
+cell it cannot finish: such a cell would be cut by the end of the session, and its checkpoint
+would live only in the run folder, which a fresh machine does not have (it would run again
+from step 0). The estimate is the longest ``script_wall_time_s`` among this method's finished
+cells of the same task (any task when none), read from their run folders and the grid's
+records. The longest, not the mean: the cells of one grid run alone or beside others, and a
+cell cut at the end costs more than a cell left for the next sweep. No finished cell of the
+method means no estimate (the cell is started while the budget lasts).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from .cell import read_results
+from .grid import Cell, Grid
+from .records import record_path
+
+__all__ = ["expected_wall_s"]
+
+
+def _wall_s(results: dict | None) -> float | None:
+    if not isinstance(results, dict) or not results.get("finished"):
+        return None
+    wall = results.get("script_wall_time_s")
+    return float(wall) if isinstance(wall, (int, float)) and wall > 0 else None
+
+
+def _record_results(path: Path | None) -> dict | None:
+    # Read for its timing only, so a record whose flags no longer match still counts: how long
+    # the method takes does not hinge on, say, a changed eval target.
+    if path is None:
+        return None
+    try:
+        rec = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    return rec.get("results") if isinstance(rec, dict) else None
+
+
+def expected_wall_s(grid: Grid, cell: Cell) -> float | None:
+    """Seconds ``cell`` is expected to run (see the module docstring), or None when unknown."""
+    same_task: list[float] = []
+    any_task: list[float] = []
+    for other in grid.cells():
+        if other.method != cell.method or other.key == cell.key:
+            continue
+        for res in (read_results(grid.run_dir(other)), _record_results(record_path(grid, other))):
+            wall = _wall_s(res)
+            if wall is not None:
+                any_task.append(wall)
+                if other.task == cell.task:
+                    same_task.append(wall)
+    walls = same_task or any_task
+    return max(walls) if walls else None
