@@ -12,12 +12,9 @@ method means no estimate (the cell is started while the budget lasts).
 
 from __future__ import annotations
 
-import json
-from pathlib import Path
-
 from .cell import read_results
 from .grid import Cell, Grid
-from .records import record_path
+from .records import raw_record
 
 __all__ = ["expected_wall_s"]
 
@@ -29,18 +26,6 @@ def _wall_s(results: dict | None) -> float | None:
     return float(wall) if isinstance(wall, (int, float)) and wall > 0 else None
 
 
-def _record_results(path: Path | None) -> dict | None:
-    # Read for its timing only, so a record whose flags no longer match still counts: how long
-    # the method takes does not hinge on, say, a changed eval target.
-    if path is None:
-        return None
-    try:
-        rec = json.loads(path.read_text())
-    except (OSError, ValueError):
-        return None
-    return rec.get("results") if isinstance(rec, dict) else None
-
-
 def expected_wall_s(grid: Grid, cell: Cell) -> float | None:
     """Seconds ``cell`` is expected to run (see the module docstring), or None when unknown."""
     same_task: list[float] = []
@@ -48,7 +33,10 @@ def expected_wall_s(grid: Grid, cell: Cell) -> float | None:
     for other in grid.cells():
         if other.method != cell.method or other.key == cell.key:
             continue
-        for res in (read_results(grid.run_dir(other)), _record_results(record_path(grid, other))):
+        # A record counts whether or not its flags still match the grid: how long a method takes
+        # does not hinge on, say, a changed eval target.
+        rec = raw_record(grid, other)
+        for res in (read_results(grid.run_dir(other)), rec and rec["results"]):
             wall = _wall_s(res)
             if wall is not None:
                 any_task.append(wall)

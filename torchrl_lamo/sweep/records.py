@@ -227,8 +227,9 @@ def resolve_configs(grid: Grid, cells: list[Cell]) -> dict[str, dict[str, Any]]:
     return out
 
 
-def _load_record(grid: Grid, cell: Cell) -> dict[str, Any] | None:
-    """The cell's record if it exists, parses, is finished and was run with the grid's flags."""
+def raw_record(grid: Grid, cell: Cell) -> dict[str, Any] | None:
+    """The cell's record file as it is (format checked, not matched to the grid), or None when
+    it is missing, corrupt or of another format."""
     path = record_path(grid, cell)
     if path is None:
         return None
@@ -237,6 +238,14 @@ def _load_record(grid: Grid, cell: Cell) -> dict[str, Any] | None:
     except (OSError, ValueError):
         return None
     if not isinstance(rec, dict) or rec.get("format") != FORMAT or not isinstance(rec.get("results"), dict):
+        return None
+    return rec
+
+
+def _load_record(grid: Grid, cell: Cell) -> dict[str, Any] | None:
+    """The cell's record if it exists, parses, is finished and was run with the grid's flags."""
+    rec = raw_record(grid, cell)
+    if rec is None:
         return None
     if rec.get("command") != cell_signature(grid, cell) or not rec["results"].get("finished"):
         return None
