@@ -60,6 +60,7 @@ _LABELS = {
     "bc": dict(paper="BC", label="BC"),
     "lamo-no-pretrain": dict(paper=None, label="LaMo w/o pre-training"),
     "lamo-lm0.1": dict(paper="LaMo", label="LaMo, language term 0.1"),
+    "lamo-lm0": dict(paper=None, label="LaMo, language term 0"),
     "wiki-rl": dict(paper=None, label="Wiki-RL"),
     "iql": dict(paper="IQL", label="IQL"),
     "cql": dict(paper="CQL", label="CQL"),
@@ -67,7 +68,8 @@ _LABELS = {
 }
 DEFAULT_ALGOS = ("lamo", "dt-paper", "torchrl-dt", "bc")  # the committed cpu-preset table
 # Methods a grid file defines by a spec (not sweep built-ins): their script and flags.
-_SPECS = {"lamo-lm0.1": dict(script="examples/offline_lamo.py", args=["--lm-weight", "0.1"])}
+_SPECS = {"lamo-lm0.1": dict(script="examples/offline_lamo.py", args=["--lm-weight", "0.1"]),
+          "lamo-lm0": dict(script="examples/offline_lamo.py", args=["--lm-weight", "0"])}
 ALGOS = {name: dict(script=(METHODS.get(name) or _SPECS[name])["script"],
                     extra=list((METHODS.get(name) or _SPECS[name])["args"]), **v)
          for name, v in _LABELS.items()}
