@@ -138,10 +138,13 @@ def _die_with_parent() -> None:
         pass
 
 
-def run_attempt(grid: Grid, cell: Cell, *, sweep_id: str, engine: str) -> dict[str, Any]:
+def run_attempt(grid: Grid, cell: Cell, *, sweep_id: str, engine: str,
+                stopping: threading.Event | None = None) -> dict[str, Any]:
     """Run one attempt at ``cell`` and wait for it; returns its record (``ok``: a finished run).
 
-    Called in the process (thread) that waits for it: the child gets SIGTERM if that thread dies."""
+    Called in the process (thread) that waits for it: the child gets SIGTERM if that thread dies.
+    ``stopping`` set (the sweep was interrupted) stops an attempt that started after
+    :func:`stop_live` looked at the running ones, as that would have."""
     run_dir = grid.run_dir(cell)
     log, records = _files(grid, cell)
     attempt = len(attempt_records(grid, cell, sweep_id)) + 1
@@ -165,6 +168,9 @@ def run_attempt(grid: Grid, cell: Cell, *, sweep_id: str, engine: str) -> dict[s
         with _LIVE_LOCK:
             _LIVE.add(proc)
         try:
+            # Set before stop_live() looks at _LIVE: either that call saw this attempt or this sees the flag.
+            if stopping is not None and stopping.is_set():
+                _stop(proc)
             rc: Any = proc.wait(timeout=grid.timeout_s)
         except subprocess.TimeoutExpired:
             rc = "timeout"
@@ -191,14 +197,15 @@ def run_attempt(grid: Grid, cell: Cell, *, sweep_id: str, engine: str) -> dict[s
     return rec
 
 
-def stop_live() -> None:
-    """SIGTERM to every attempt this process is running (each checkpoints and exits 143)."""
+def stop_live(sig: int = signal.SIGTERM) -> None:
+    """``sig`` to every attempt this process is running: SIGTERM, each checkpoints and exits 143;
+    SIGKILL, each stops at once (losing the steps since its last checkpoint)."""
     with _LIVE_LOCK:
         procs = list(_LIVE)
     for proc in procs:
         if proc.poll() is None:
             try:
-                os.killpg(proc.pid, signal.SIGTERM)
+                os.killpg(proc.pid, sig)
             except ProcessLookupError:
                 pass
 

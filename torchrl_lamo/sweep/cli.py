@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import datetime as _dt
 import shlex
+import signal
 import sys
 import threading
 import time
@@ -29,7 +30,7 @@ from typing import Any
 
 from .._utils.errors import UsageError
 from .._utils.io import atomic_write_bytes, atomic_write_json
-from .cell import attempt_records, cell_command, cell_state
+from .cell import attempt_records, cell_command, cell_state, stop_live
 from .engines import ENGINES
 from .grid import Cell, Grid, load_grid
 from .records import read_record, stale_run_note, sync_record
@@ -237,8 +238,34 @@ def main(argv: list[str] | None = None) -> dict:
                      **kw)
 
 
+def _stop_on_signals() -> None:
+    """SIGTERM (``kill``, a batch system's preemption) stops the sweep as Ctrl-C does: no new cell,
+    the running ones checkpoint and stop, the summary says so, exit 143 (130 for Ctrl-C). Without
+    this SIGTERM killed the sweep at once: its children still checkpointed (PR_SET_PDEATHSIG),
+    but the summary kept them "running". A second signal stops the running cells at once."""
+    from ..trainer.config import TrainingInterrupted
+
+    received: list[int] = []
+
+    def handler(signum, frame):
+        received.append(signum)
+        name = signal.Signals(signum).name
+        if len(received) > 1:
+            stop_live(signal.SIGKILL)
+            raise TrainingInterrupted(f"[sweep] {name} again: the running cells were killed; run the same "
+                                      "command again to resume them from their last checkpoints.", 128 + signum)
+        print(f"\n[sweep] {name}: starting no new cell; the running ones checkpoint and stop (send it again "
+              "to kill them at once).", file=sys.stderr, flush=True)
+        raise TrainingInterrupted(f"[sweep] stopped by {name}; run the same command again to resume the "
+                                  "interrupted cells from their checkpoints.", 128 + signum)
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, handler)
+
+
 def run_cli(argv: list[str] | None = None) -> None:
-    """The command: usage errors as one line (exit 2); exit 1 when a cell failed."""
+    """The command: usage errors as one line (exit 2); exit 1 when a cell failed; 130 / 143 after
+    SIGINT / SIGTERM (the running cells checkpointed)."""
     from ..trainer.config import cli
 
     def _main(a):
@@ -246,4 +273,5 @@ def run_cli(argv: list[str] | None = None) -> None:
         if any(c["status"] in ("failed", "interrupted") for c in res.get("cells", [])):
             sys.exit(1)
 
+    _stop_on_signals()
     cli(_main, argv)

@@ -75,8 +75,11 @@ def run_local(grid: Grid, cells: Sequence[Cell], *, sweep_id: str, on_event: Eve
         print(note, file=sys.stderr, flush=True)
     t0 = time.perf_counter()
     lock = threading.Lock()
+    stopping = threading.Event()  # the sweep was interrupted: no new cell, no retry
 
     def attempts(cell: Cell) -> str:
+        if stopping.is_set():
+            return "not run (sweep stopped)"
         if time_budget_s is not None:
             left = time_budget_s - (time.perf_counter() - t0)
             if left <= 0:
@@ -92,11 +95,13 @@ def run_local(grid: Grid, cells: Sequence[Cell], *, sweep_id: str, on_event: Eve
         for attempt in range(grid.retries + 1):
             with lock:
                 on_event(cell, "start", {"attempt": attempt + 1})
-            rec = run_attempt(grid, cell, sweep_id=sweep_id, engine="local")
+            rec = run_attempt(grid, cell, sweep_id=sweep_id, engine="local", stopping=stopping)
             with lock:
                 on_event(cell, "attempt", rec)
             if rec["ok"]:
                 return "finished"
+            if stopping.is_set():  # stopped by the sweep's interrupt (it checkpointed): not a failure to retry
+                return "interrupted"
         return "failed"
 
     def one(cell: Cell) -> str:
@@ -110,6 +115,7 @@ def run_local(grid: Grid, cells: Sequence[Cell], *, sweep_id: str, on_event: Eve
         futures = {c.key: pool.submit(one, c) for c in cells}
         return {key: f.result() for key, f in futures.items()}
     except BaseException:
+        stopping.set()
         pool.shutdown(wait=False, cancel_futures=True)
         stop_live()  # the running attempts checkpoint and exit; a re-run resumes them
         raise
