@@ -56,8 +56,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="submitit: the executor (default: slurm where sbatch is found, else local)")
     p.add_argument("--submitit-param", action="append", default=[], metavar="KEY=VALUE",
                    help="submitit: an executor parameter, e.g. slurm_partition=gpu (repeatable)")
-    p.add_argument("--time-budget", type=float, default=None, help="local: start no new cell after this many seconds, nor one that its method's "
-                   "finished cells (run folders, records) say would end after them")
+    p.add_argument("--time-budget", type=float, default=None,
+                   help="local: start no new cell after this many seconds, nor one that its method's finished "
+                        "cells (run folders, records) say would end after them")
     p.add_argument("--summary", default=None, help="the summary JSON (default <out>/sweep_summary.json)")
     p.add_argument("--dry-run", action="store_true", help="print each cell's command; run and write nothing")
     p.add_argument("--collect", action="store_true", help="run nothing: the summary and table of the finished cells")

@@ -41,8 +41,8 @@ from ..envs.tasks import default_dataset
 from ..trainer.config import _NOT_SAVED, SESSION_FIELDS
 from .grid import Cell, Grid
 
-__all__ = ["FORMAT", "NOT_COMPARED", "cell_signature", "config_diff", "read_record", "record_path", "resolve_configs",
-           "stale_run_note", "sync_record"]
+__all__ = ["FORMAT", "NOT_COMPARED", "cell_signature", "config_diff", "raw_record", "read_record", "record_path",
+           "resolve_configs", "stale_run_note", "sync_record"]
 
 FORMAT = 1
 DROPPED = ("train_log",)  # per-step losses: in the run folder's results.json and log.csv
