@@ -19,9 +19,10 @@ resumed from its checkpoint). Runs go seed-major (every algorithm at seed 0 firs
 cut short by ``--time-budget`` is still balanced. ``--extra`` flags that are session options
 (``--device``, ``--threads``, ...) follow a run through ``--resume``; the others only start runs.
 
-Outputs (prefix ``benchmarks/results/scores`` for the ``cpu`` preset,
-``benchmarks/results/scores_<preset>`` otherwise): ``.json`` (every run and cell),
-``.md`` (mean +/- std normalised score per cell beside the paper's numbers) and ``.png``.
+Outputs (prefix ``benchmarks/results/scores_<preset>``, or ``scores_<grid name>`` with ``--grid``;
+``benchmarks/results/scores`` is the comparison grid's, written with an explicit ``--out-prefix``):
+``.json`` (every run and cell), ``.md`` (mean +/- std normalised score per cell beside the paper's
+numbers, LaMo minus each method with intervals and tests) and ``.png``.
 
     python benchmarks/scores.py --preset smoke                          # tiny generated data, ~1-2 min
     python benchmarks/scores.py --preset cpu --tasks hopper,walker2d --seeds 0,1,2 --collect   # tables only
@@ -30,7 +31,7 @@ Outputs (prefix ``benchmarks/results/scores`` for the ``cpu`` preset,
         --ratios 0.005,0.01,0.1,1 --seeds 0,1,2 --extra "--device cuda"    # the GPU grid
     python benchmarks/scores.py --preset cpu --seeds 0,1,2 --engine ray --address auto   # on a Ray cluster
     python benchmarks/scores.py --grid benchmarks/grids/cpu_comparison.yaml --collect \
-        --out-prefix benchmarks/results/scores_cpu_comparison     # a grid file's cells (and records)
+        --out-prefix benchmarks/results/scores     # a grid file's cells (and records): the committed table
 
 ``--grid GRID.yaml`` takes the tasks, ratios, seeds, methods and flags from a sweep's grid file
 (its method names must be ones this script labels), records included: the table of a grid run
@@ -372,7 +373,7 @@ def main(argv=None) -> dict:
     p.add_argument("--dataset", default=None, help="dataset name/path passed to every run (default: the task's)")
     p.add_argument("--extra", default="", help="extra flags for every run, e.g. '--device cuda'")
     p.add_argument("--runs-dir", default=None, help="where runs go (default runs/scores/<preset>)")
-    p.add_argument("--out-prefix", default=None, help="output prefix (default benchmarks/results/scores[_<preset>])")
+    p.add_argument("--out-prefix", default=None, help="output prefix (default benchmarks/results/scores_<preset>, or scores_<grid name> with --grid)")
     p.add_argument("--timeout", type=float, default=None, help="seconds per run before it is stopped")
     p.add_argument("--time-budget", type=float, default=None, help="start no new run after this many seconds (local)")
     p.add_argument("--paper-ratio", default="",
@@ -412,8 +413,10 @@ def main(argv=None) -> dict:
     ratios = [float(r) for r in args.ratios.split(",")]
     seeds = [int(s) for s in args.seeds.split(",")]
     runs_dir = Path(args.runs_dir) if args.runs_dir else ROOT / "runs" / "scores" / args.preset
+    # Never the bare ``scores`` prefix by default: that table is the comparison grid's, and a quick
+    # preset run must not overwrite it.
     prefix = Path(args.out_prefix) if args.out_prefix else (
-        C.RESULTS / ("scores" if args.preset == "cpu" else f"scores_{args.preset}"))
+        C.RESULTS / (f"scores_{grid.name}" if args.grid else f"scores_{args.preset}"))
     extra = shlex.split(args.extra)
     paper_ratio = {float(a): float(b) for a, b in (kv.split("=") for kv in args.paper_ratio.split(",") if kv)}
 
@@ -421,7 +424,7 @@ def main(argv=None) -> dict:
 
     device = torch.device("cuda" if "cuda" in args.extra and torch.cuda.is_available() else "cpu")
     result = {"benchmark": "scores", "command": C.command_line(), "args": vars(args), "preset": args.preset,
-              "machine": C.machine_info(device), "runs": []}
+              "machine": C.machine_info(device), "out_prefix": str(prefix), "runs": []}
     t_start = time.perf_counter()
     datasets = {}
     for task in ([] if args.grid else tasks):

@@ -354,6 +354,24 @@ def test_score_table_verdicts_name_the_separation():
     assert "cpu_capability" in scores.run_versions(runs[1:]) and "DIFFER" not in scores.run_versions(runs[2:])
 
 
+def test_score_table_default_prefix_never_overwrites_the_comparison_table(tmp_path, monkeypatch):
+    """``benchmarks/results/scores.*`` is the comparison grid's table; a preset run or another grid
+    writes beside it unless ``--out-prefix`` says otherwise."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("scores_for_prefix", ROOT / "benchmarks" / "scores.py")
+    scores = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(scores)
+    monkeypatch.chdir(ROOT)
+    base = ["--dry-run", "--runs-dir", str(tmp_path / "runs")]
+    results = ROOT / "benchmarks" / "results"
+    assert scores.main(["--preset", "cpu", "--tasks", "hopper", "--seeds", "0", *base])["out_prefix"] == str(results / "scores_cpu")
+    grid = scores.main(["--grid", "benchmarks/grids/cpu_kitchen.yaml", *base])
+    assert grid["out_prefix"] == str(results / "scores_cpu_kitchen")
+    assert scores.main(["--preset", "cpu", "--tasks", "hopper", "--seeds", "0", "--out-prefix", str(tmp_path / "t"),
+                        *base])["out_prefix"] == str(tmp_path / "t")
+
+
 @pytest.mark.parametrize("path", sorted((ROOT / "benchmarks" / "grids").glob("*.yaml")), ids=lambda p: p.stem)
 def test_committed_grids_load_and_their_methods_have_score_labels(path, monkeypatch):
     """Every grid file in benchmarks/grids parses, keeps its records apart from its run folders, and
