@@ -311,7 +311,9 @@ def write_markdown(result: dict, path: Path) -> None:
                          + (f" -- {r['detail'].strip().splitlines()[-1][:200]}" if r.get("detail") else ""))
     done = [r for r in result["runs"] if str(r["status"]).startswith("done")]
     if done:
-        lines += ["", "| run | score | train wall (s) | script wall (s) | steps |", "|---|---|---|---|---|"]
+        lines += ["", "Train wall sums every attempt of a run; script wall is its last process only, so a run "
+                  "resumed from a checkpoint can show less script wall than train wall.", "",
+                  "| run | score | train wall (s) | script wall (s) | steps |", "|---|---|---|---|---|"]
         for r in done:
             lines.append(f"| {r['algo']} {r['task']} r={r['ratio']:g} s={r['seed']} | {r['score']:.1f} | "
                          f"{(r.get('train_wall_time_s') or 0):.0f} | {(r.get('script_wall_time_s') or 0):.0f} | "

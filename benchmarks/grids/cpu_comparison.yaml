@@ -21,7 +21,7 @@
 # 2 cores (~3-4 h in all for 80 cells on the Xeon, ~6-7 h on the AMD EPYC):
 #   python -m torchrl_lamo.sweep benchmarks/grids/cpu_comparison.yaml --max-concurrent 2 --time-budget 3000
 #   python benchmarks/scores.py --grid benchmarks/grids/cpu_comparison.yaml --collect \
-#       --out-prefix benchmarks/results/scores_cpu_comparison   # the table, 95% bootstrap intervals of LaMo minus each
+#       --out-prefix benchmarks/results/scores   # the table, 95% bootstrap intervals of LaMo minus each
 name: cpu_comparison
 out: runs/sweeps/cpu_comparison
 records: benchmarks/results/cells/cpu_comparison   # finished cells, committed (docs/sweeps.md)
