@@ -1,5 +1,6 @@
 # The paper's comparison at a longer CPU budget (issue 12): Hopper and Walker2d at ratio 0.01,
-# 5 seeds, LaMo against its ablation without pre-training, both DTs, the value-based baselines and BC,
+# 6 seeds (a 6th after the first 5: an exact paired permutation test on 5 seeds cannot go below
+# p = 0.0625, on 6 it can reach 0.031), LaMo against its ablation without pre-training, both DTs, the value-based baselines and BC,
 # on the same ratio-subsampled hopper/walker2d-medium data and the same evaluator. The data is the
 # canonical generated medium-v0 (1M transitions, ~2,000 Hopper / ~1,100 Walker2d episodes), so ratio
 # 0.01 keeps ~20 / ~11 trajectories as in the paper (a 50K dataset kept one, and the grid then
@@ -18,7 +19,7 @@
 # Resumable in chunks over several sessions and machines: every finished cell is skipped on a re-run,
 # a cut one resumes from its checkpoint, and each finished cell's results are copied to `records`
 # (tracked in git), so a fresh checkout skips them too. Each run takes one thread; two at once on
-# 2 cores (~3-4 h in all for 80 cells on the Xeon, ~6-7 h on the AMD EPYC):
+# 2 cores (~5 h in all for the 96 cells on the 2-core AMD EPYC: 9.8 h of summed script wall time):
 #   python -m torchrl_lamo.sweep benchmarks/grids/cpu_comparison.yaml --max-concurrent 2 --time-budget 3000
 #   python benchmarks/scores.py --grid benchmarks/grids/cpu_comparison.yaml --collect \
 #       --out-prefix benchmarks/results/scores   # the table, 95% bootstrap intervals of LaMo minus each
@@ -28,7 +29,7 @@ records: benchmarks/results/cells/cpu_comparison   # finished cells, committed (
 preset: cpu
 tasks: [hopper, walker2d]
 ratios: [0.01]
-seeds: [0, 1, 2, 3, 4]
+seeds: [0, 1, 2, 3, 4, 5]
 args: [--generate-transitions, "1000000"]   # the canonical medium-v0 (the cpu preset's default is a 50K one)
 methods:
   lamo: {args: [--steps, "2000", --eval-every, "250"]}
