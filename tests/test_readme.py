@@ -31,3 +31,23 @@ def test_readme_example_runs_after_quickstart(session_root):
     assert float(losses["loss_action"]) > 0
     lora = [p for n, p in namespace["actor"].named_parameters() if "lora_B" in n]
     assert lora and any(p.detach().abs().sum() > 0 for p in lora)  # B moved from zero: the step happened
+
+
+def test_readme_collector_block_runs():
+    text = README.read_text()
+    section = text[text.index("## A rollout with a TorchRL collector"):]
+    code = re.search(r"```python\n(.*?)```", section, re.S).group(1)
+    namespace: dict = {}
+    exec(compile(code, str(README), "exec"), namespace)
+    batch = namespace["batch"]
+    assert batch.shape == (2, 50)
+    assert batch["action"].abs().max() <= 1.0
+
+
+def test_readme_stays_a_guide():
+    """The README is a user's guide (issue 25): short, with an install line; history lives in docs/results.md."""
+    text = README.read_text()
+    assert len(text.splitlines()) <= 160
+    assert "pip install" in text and "## Install" in text
+    for doc in ("docs/results.md", "docs/index.md", "docs/reliability.md"):
+        assert doc in text and (README.parent / doc).exists(), doc
