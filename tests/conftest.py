@@ -76,3 +76,20 @@ def data_root(tmp_path_factory):
     write_dataset(root, rollout_episodes(limits=(30, 40, 25, 50, 20, 35), seed=3))
     with using_data_roots(root):
         yield root
+
+
+# The fast tier (`pytest -m "not slow"`) leaves out whole files that drive real command lines,
+# generate datasets, train, or start other processes; tests elsewhere mark themselves with
+# @pytest.mark.slow. `make test` and CI run everything.
+SLOW_FILES = {
+    "test_atari.py", "test_benchmarks.py", "test_datasets.py", "test_distributed.py", "test_examples.py",
+    "test_faults_data.py", "test_faults_trainer.py", "test_generate.py", "test_kitchen.py", "test_reacher2d.py",
+    "test_readme.py", "test_records_config.py", "test_sweep.py", "test_sweep_budget.py", "test_sweep_interrupt.py",
+    "test_training_data.py", "test_value_baselines.py",
+}
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if item.path.name in SLOW_FILES:
+            item.add_marker(pytest.mark.slow)
