@@ -12,6 +12,9 @@ the examples' ``--help`` needs) does not pay for torch, transformers and peft.
 from __future__ import annotations
 
 from ._utils.lazy import lazy_exports
+# Registers torchrl_lamo/Reacher2d-v0 and torchrl_lamo/Kitchen-v1 with gymnasium (~0.1 s, no torch):
+# gymnasium 1.x dropped the "gymnasium.envs" plugin entry point that would do this at its own import.
+from . import envs as _envs  # noqa: E402,F401
 
 __version__ = "0.1.0"
 
