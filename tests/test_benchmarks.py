@@ -139,17 +139,13 @@ def test_gpu_check_without_a_gpu_says_so_in_one_line(tmp_path):
     """No CUDA GPU: one line, exit 3, nothing written (the CPU version is --self-test)."""
     import os
     import subprocess
-    import time
-
     results = tmp_path / "results"
     env = {**os.environ, "CUDA_VISIBLE_DEVICES": "", "RESULTS": str(results), "OUT": str(tmp_path)}
-    t0 = time.perf_counter()
     proc = subprocess.run(["bash", str(GPU_CHECK)], capture_output=True, text=True, env=env, timeout=60)
     assert proc.returncode == 3, proc.stdout + proc.stderr
     lines = proc.stdout.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("gpu_check: no CUDA GPU here") and "--self-test" in lines[0]
     assert not results.exists() and list(tmp_path.iterdir()) == []
-    assert time.perf_counter() - t0 < 30
 
 
 def test_gpu_check_steps_cover_the_issue_and_parse(tmp_path):

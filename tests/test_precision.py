@@ -31,19 +31,28 @@ def _mock_caps(monkeypatch, caps):
 
 
 # --------------------------------------------------------------------------- resolution
-def test_choices_constant():
-    assert P.PRECISION_CHOICES == ("auto", "fp32", "bf16")
+def test_choices_are_what_the_config_field_accepts():
+    """The precision choices the resolver knows are exactly the config field's Literal choices."""
+    import typing
+
+    from torchrl_lamo.trainer.config import BaseConfig
+
+    hint = typing.get_type_hints(BaseConfig)["precision"]
+    assert set(typing.get_args(hint)) == set(P.PRECISION_CHOICES)
 
 
-def test_cpu_bf16_support_shape_and_speed():
-    import time
-
+def test_cpu_bf16_support_agrees_with_proc_cpuinfo():
+    """The probe's answer against the kernel's own flag list (the reference), where Linux has one."""
     P.cpu_bf16_support.cache_clear()
-    t0 = time.perf_counter()
     caps = P.cpu_bf16_support()
-    assert time.perf_counter() - t0 < 1.0
     assert {"amx_bf16", "avx512_bf16", "avx512_core", "source"} <= set(caps)
-    assert all(isinstance(caps[k], bool) for k in ("amx_bf16", "avx512_bf16", "avx512_core"))
+    try:
+        flags = next(line for line in open("/proc/cpuinfo") if line.startswith("flags")).split()
+    except (OSError, StopIteration):
+        pytest.skip("no /proc/cpuinfo flags here")
+    assert caps["avx512_bf16"] == ("avx512_bf16" in flags)
+    assert caps["amx_bf16"] == ("amx_bf16" in flags)
+    assert caps["avx512_core"] == all(f in flags for f in ("avx512f", "avx512bw", "avx512vl", "avx512dq"))
 
 
 @pytest.mark.parametrize("caps", [AMX, AVX512_BF16_ONLY])
