@@ -26,9 +26,13 @@ import dataclasses
 import datetime
 import os
 from collections.abc import Callable
-from typing import Any, TypeVar
+from typing import TYPE_CHECKING, Any, TypeVar
 
-__all__ = ["DistInfo", "init_distributed", "rank_seed", "per_rank", "RANK_SEED_BASE"]
+if TYPE_CHECKING:
+    import torch
+
+__all__ = ["DistInfo", "init_distributed", "rank_seed", "per_rank", "RANK_SEED_BASE", "data_parallel_world",
+           "valid_share"]
 
 T = TypeVar("T")
 
@@ -169,6 +173,34 @@ def per_rank(total: int, info: DistInfo, flag: str) -> int:
     return total // info.world_size
 
 
+def data_parallel_world() -> int:
+    """World size of the default process group (1 when none is initialised)."""
+    import torch.distributed as dist
+
+    if not (dist.is_available() and dist.is_initialized()):
+        return 1
+    return int(dist.get_world_size())
+
+
+def valid_share(count: torch.Tensor) -> torch.Tensor:
+    """This rank's share of the global count of valid elements: ``max(sum over ranks of
+    count, 1) / world_size`` (one all-reduce of one number).
+
+    A masked loss ``sum over this rank's valid elements / valid_share(n_valid)`` on every rank,
+    averaged by DDP (or FSDP) over the ranks, is the one-process masked mean of the global
+    batch, and so is its gradient: each rank weighs in with its own number of valid elements
+    instead of one equal vote per rank. Without a process group of several ranks it is
+    ``max(count, 1)``."""
+    import torch
+    import torch.distributed as dist
+
+    world = data_parallel_world()
+    total = count.detach().to(torch.float64).reshape(1).clone()
+    if world > 1:
+        dist.all_reduce(total, op=dist.ReduceOp.SUM)
+    return (total.clamp_min(1) / world).reshape(())
+
+
 def init_distributed(device_type: str, timeout_minutes: float | None = None) -> DistInfo:
     """Join the process group ``torchrun`` set up (``WORLD_SIZE > 1``), else a one-process run.
 
@@ -181,6 +213,9 @@ def init_distributed(device_type: str, timeout_minutes: float | None = None) -> 
     import torch
     import torch.distributed as dist
 
+    from .parent_watch import die_with_launcher
+
+    die_with_launcher()  # torchrun starts workers in sessions of their own: a kill -9 of it reaches none
     rank, local = int(os.environ["RANK"]), int(os.environ.get("LOCAL_RANK", "0"))
     backend = "nccl" if device_type == "cuda" else "gloo"
     if backend == "nccl":

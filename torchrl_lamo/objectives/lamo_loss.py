@@ -11,6 +11,7 @@ from tensordict.nn import dispatch
 from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule
 
+from .._utils.distributed import data_parallel_world, valid_share
 from ..modules.actor import LaMoActor
 
 __all__ = ["LaMoLoss"]
@@ -27,6 +28,12 @@ class LaMoLoss(LossModule):
     blocks with the LM's own (frozen) token embedding and head. The total loss is the
     sum of the ``loss_*`` entries; ``language_ce`` (unweighted, detached) is logged
     beside them and must not be summed.
+
+    Data-parallel (DDP / FSDP under ``torchrun``): each rank's masked terms divide by its share
+    of the valid steps of all ranks (see :attr:`sync_valid_count`), not by its own count, so
+    the averaged gradient is the one-process gradient of the global batch, padding included.
+    A rank's own ``loss_action`` is then its contribution, not its batch's mean; the mean of
+    the ranks' values (what the trainer logs) is the global batch's masked mean.
 
     Args:
         actor_network: the :class:`LaMoActor` being trained.
@@ -73,6 +80,14 @@ class LaMoLoss(LossModule):
 
     default_keys = _AcceptedKeys()
     tensor_keys: _AcceptedKeys
+
+    #: Whether the masked means divide by this rank's share of the valid steps of all ranks
+    #: (:func:`~torchrl_lamo._utils.distributed.valid_share`, one all-reduce of one number)
+    #: instead of by its own count, so that DDP's (or FSDP's) average of the ranks' gradients
+    #: is the one-process gradient of the global batch's masked mean. ``None`` (default): when
+    #: a process group of several ranks is initialised and gradients are on (a training step,
+    #: run by every rank); ``False``: never (each rank's own masked mean); ``True``: always.
+    sync_valid_count: bool | None = None
 
     def __init__(
         self,
@@ -143,12 +158,17 @@ class LaMoLoss(LossModule):
         if mask is None:
             mask = torch.ones(pred.shape[:-1], dtype=torch.bool, device=pred.device)
         mask = mask.to(pred.device).bool()
+        n_valid = mask.sum()
+        share = self._valid_share(n_valid)  # None on one process: each mean over this batch alone
         if self.actor_network.config.action_space == "discrete":
-            loss_action = _masked_cross_entropy(pred, target, mask)
+            loss_action = _masked_cross_entropy(pred, target, mask, share)
         else:
             err = (pred - target.float()).pow(2).sum(-1)
-            n_valid = mask.sum().clamp_min(1) * pred.shape[-1]
-            loss_action = torch.where(mask, err, torch.zeros_like(err)).sum() / n_valid
+            total = torch.where(mask, err, torch.zeros_like(err)).sum()
+            if share is None:
+                loss_action = total / (n_valid.clamp_min(1) * pred.shape[-1])
+            else:
+                loss_action = total / (share.to(total.dtype) * pred.shape[-1])
         out = TensorDict(loss_action=loss_action, batch_size=[])
 
         if self.lm_weight > 0:
@@ -166,8 +186,19 @@ class LaMoLoss(LossModule):
 
             token_mask = mask.reshape(-1, mask.shape[-1]).repeat_interleave(3, dim=1)
             align = alignment_loss(tokens, self.alignment_centers, token_mask)
+            if share is not None:  # from this rank's mean (over 3 n_valid tokens) to its share of the global one
+                align = align * (n_valid.clamp_min(1).to(align.dtype) / share.to(align.dtype))
             out.set("loss_alignment", self.alignment_weight * self.alignment_scale * align)
         return out
+
+    def _valid_share(self, n_valid: torch.Tensor) -> torch.Tensor | None:
+        # The language term needs none: every rank sends lm_batch_size / N unpadded blocks of
+        # the same length, so the ranks' token counts are equal and the mean of their means is
+        # the global mean.
+        sync = self.sync_valid_count
+        if sync is None:
+            sync = torch.is_grad_enabled() and data_parallel_world() > 1
+        return valid_share(n_valid) if sync else None
 
     def _language_batch(self, tensordict: TensorDictBase) -> torch.Tensor:
         key = self.tensor_keys.language_input_ids
@@ -185,8 +216,10 @@ class LaMoLoss(LossModule):
             raise RuntimeError("The language batch iterator is exhausted; give LaMoLoss an endless iterator.") from err
 
 
-def _masked_cross_entropy(logits: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """Mean CE over valid steps; ``target`` holds indices ``[*B, K]`` / ``[*B, K, 1]`` or one-hot ``[*B, K, A]``."""
+def _masked_cross_entropy(logits: torch.Tensor, target: torch.Tensor, mask: torch.Tensor,
+                          share: torch.Tensor | None = None) -> torch.Tensor:
+    """Mean CE over valid steps; ``target`` holds indices ``[*B, K]`` / ``[*B, K, 1]`` or one-hot ``[*B, K, A]``.
+    ``share``: the divisor instead of the valid count (this rank's share of all ranks' count)."""
     if target.shape == logits.shape and target.shape[-1] > 1:
         target = target.argmax(-1)
     elif target.dim() == logits.dim():
@@ -194,4 +227,5 @@ def _masked_cross_entropy(logits: torch.Tensor, target: torch.Tensor, mask: torc
     target = target.long()
     ce = torch.nn.functional.cross_entropy(logits.flatten(0, -2), target.flatten().clamp_min(0), reduction="none")
     ce = ce.reshape(mask.shape)
-    return torch.where(mask, ce, torch.zeros_like(ce)).sum() / mask.sum().clamp_min(1)
+    total = torch.where(mask, ce, torch.zeros_like(ce)).sum()
+    return total / (mask.sum().clamp_min(1) if share is None else share.to(total.dtype))
