@@ -167,20 +167,29 @@ def test_trainable_state_dict_roundtrip_through_safetensors(tmp_path):
 
 
 def test_custom_keys():
-    model = actor(observation=("obs", "state"), action_pred="pred")
+    """Renamed keys read the same inputs: the output equals the default-key actor's on the same data."""
+    model = actor(observation=("obs", "state"), action_pred="pred").eval()
+    reference = actor().eval()  # same seed, same weights
     td = make_batch()
+    expect = reference(td.clone())["action_pred"]
     td["obs", "state"] = td.pop("observation")
-    assert model(td)["pred"].shape == (3, 6, ACT)
+    torch.testing.assert_close(model(td)["pred"], expect)
     assert ("obs", "state") in model.in_keys and model.out_keys == ["pred"]
     with pytest.raises(KeyError, match="settable keys"):
         model.set_keys(reward="r")
 
 
 def test_extra_batch_dims_and_missing_mask():
+    """Leading batch dims are flattened and a missing mask means every step is valid: the values
+    equal the flat batch with an all-True mask, element for element."""
     model = actor().eval()
-    td = make_batch(B=6).reshape(2, 3, 6)  # [2, 3, K]
+    flat = make_batch(B=6)
+    expect = model(flat.clone())["action_pred"]
+    td = flat.clone().reshape(2, 3, 6)  # [2, 3, K]
     del td["mask"]
-    assert model(td)["action_pred"].shape == (2, 3, 6, ACT)
+    out = model(td)["action_pred"]
+    assert out.shape == (2, 3, 6, ACT)
+    torch.testing.assert_close(out.reshape(6, 6, ACT), expect)
 
 
 def test_wrong_dims_and_options_raise():
