@@ -66,6 +66,9 @@ class Config(BaseConfig):
     alignment_clusters: int = field(default=1000, metadata={"help": "k-means centroids of the alignment term"})
     alignment_anneal_steps: int = field(default=5000, metadata={
         "help": "the alignment weight decays (sigmoid) to ~0 over this many steps, half at the middle (Wiki-RL)"})
+    eval_action: Literal["sample", "argmax"] = field(default="sample", metadata={
+        "help": "discrete actions (Atari) in evaluation: a sample of the logits' softmax (DT's protocol) or their "
+                "argmax (LaMo's released code; the paper preset on Atari); ignored for continuous actions"})
     ablation: str | None = field(default=None, metadata={
         "help": "one of the paper's ablations on top of the preset: " + ", ".join(
             ["no-pretrain", "full", "frozen", "linear", "lm0", "lm1", "dt-paper", "wiki-rl"])})
@@ -87,6 +90,65 @@ class Config(BaseConfig):
             raise UsageError(f"--lm-weight {self.lm_weight}: must be >= 0 (the paper uses 0, 0.1, 1).")
         if not 0 <= self.lora_dropout < 1:
             raise UsageError(f"--lora-dropout {self.lora_dropout}: must be in [0, 1).")
+        if self.lora_alpha <= 0:
+            raise UsageError(f"--lora-alpha {self.lora_alpha}: must be > 0 (the paper uses 32).")
+        if self.lm_max_blocks is not None and self.lm_max_blocks < 1:
+            raise UsageError(f"--lm-max-blocks {self.lm_max_blocks}: must be >= 1 (or omitted for all blocks).")
+        self._check_backbone()
+
+    def _check_backbone(self) -> None:
+        """What the LM's config alone tells (no weights are read): the name resolves, it has the
+        blocks, positions and tokenizer this config asks of it."""
+        lm = _lm_info(self.backbone)
+        if lm.random_only and self.pretrained:
+            raise UsageError(f"--backbone {self.backbone} is a random architecture without pre-trained weights; add "
+                             "--no-pretrained, or choose a pre-trained LM such as smollm2-135m (offline) or gpt2.")
+        if self.n_layers is not None and self.n_layers > lm.n_layers:
+            raise UsageError(f"--n-layers {self.n_layers}: the backbone {self.backbone} has only {lm.n_layers} blocks; "
+                             f"use --n-layers {lm.n_layers} or less (or omit it for all).")
+        kind = "its learned position table" if lm.learned_positions else "its rotary positions were trained"
+        if lm.positions and 3 * self.context_len > lm.positions:
+            raise UsageError(f"--context-len {self.context_len}: 3 x K = {3 * self.context_len} tokens, but "
+                             f"{self.backbone} takes at most {lm.positions} positions ({kind} up to that); use "
+                             f"--context-len {lm.positions // 3} or less.")
+        if self.lm_weight > 0 or self.lm_heldout_blocks > 0:
+            if lm.random_only:
+                raise UsageError(f"--lm-weight {self.lm_weight} / --lm-heldout-blocks {self.lm_heldout_blocks} need the "
+                                 f"backbone's tokenizer, and {self.backbone} is a random test architecture without one. "
+                                 "Use --lm-weight 0 --lm-heldout-blocks 0 with this backbone.")
+            if lm.positions and self.lm_block_len > lm.positions:
+                raise UsageError(f"--lm-block-len {self.lm_block_len}: {self.backbone} takes at most {lm.positions} "
+                                 f"positions ({kind} up to that); use --lm-block-len {lm.positions} or less.")
+        if self.alignment_weight > 0 and lm.vocab_size and self.alignment_clusters > lm.vocab_size:
+            raise UsageError(f"--alignment-clusters {self.alignment_clusters}: {self.backbone} has only {lm.vocab_size} "
+                             "token embeddings; use fewer centroids.")
+
+    def train_memory(self, task):
+        # The activations kept for backward: at least ~12 x width values per token and block
+        # (attention input/output, the MLP's 4 x width, norms), 2 bytes each (bf16 at least).
+        lm = _lm_info(self.backbone)
+        blocks = self.n_layers or lm.n_layers
+        per_token = lm.width * (12 * blocks + 8) * 2
+        needs = [("batch_size", self.batch_size, self.segment_bytes(task) + 3 * self.context_len * per_token)]
+        if self.lm_weight > 0 or self.lm_heldout_blocks > 0:
+            needs.append(("lm_batch_size", self.lm_batch_size, self.lm_block_len * per_token))
+        return needs
+
+
+def _lm_info(name: str):
+    """The backbone's facts from its config (cached: validation asks several times)."""
+    from torchrl_lamo._utils.lm_info import BackboneNotFound, OFFLINE_NAMES, describe_backbone
+
+    if name not in _LM_INFO:
+        try:
+            _LM_INFO[name] = describe_backbone(name)
+        except BackboneNotFound as err:
+            raise UsageError(f"--backbone {name}: {err}. Give a Hugging Face hub id, a local model folder, a .gguf "
+                             f"file, or one of the names that work offline: {', '.join(OFFLINE_NAMES)}.") from None
+    return _LM_INFO[name]
+
+
+_LM_INFO: dict = {}
 
 
 PRESETS = {
@@ -138,7 +200,7 @@ class _ByTask(dict):
 # preset: the first 2 SmolLM2 blocks and the DQN CNN, short contexts, 1,500 steps (400 do not beat random:
 # docs/atari.md), 50K generated transitions, one evaluation capped at 2,500 steps (a policy that never
 # serves would otherwise run 27,000).
-PRESETS["paper"] = _ByTask(PRESETS["paper"], atari=dict(eval_max_steps=27_000))
+PRESETS["paper"] = _ByTask(PRESETS["paper"], atari=dict(eval_max_steps=27_000, eval_action="argmax"))
 # Kitchen (cpu preset): 2,000 steps evaluated every 250; at the MuJoCo 400 steps no method completed a
 # subtask on the scripted kitchen-partial (benchmarks/grids/cpu_kitchen.yaml, docs/kitchen.md).
 KITCHEN_CPU = dict(steps=2000, eval_every=250)
@@ -157,7 +219,7 @@ ABLATIONS = {
     "lm1": dict(lm_weight=1.0),             # language term weight 1
     # The paper's DT: the original DT's 3-layer width-128 GPT-2, random init, trained fully.
     "dt-paper": dict(backbone="dt-paper", pretrained=False, finetune="full", mlp_embedding=False, lm_weight=0.0,
-                     n_layers=3),
+                     n_layers=3, eval_action="sample"),  # DT's Atari evaluation samples
     # Wiki-RL (Reid et al. 2022), the paper's other LM baseline: the pre-trained LM fully fine-tuned,
     # linear embeddings, the language term (their co_lambda 0.1) and their embedding-alignment term
     # (weight 0.1, 1000 centroids, annealed over 5000 steps). Differences: docs/baselines.md.

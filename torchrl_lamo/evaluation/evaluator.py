@@ -11,10 +11,18 @@ Seeding: sub-env ``i`` is wrapped so that its resets use a fixed seed, i.e. its
 episode starts from ``gymnasium_env.reset(seed=seeds[i])``. The episodes of the
 different targets share the same seeds (a paired comparison), and the seeds of
 round ``r`` are ``episode_seeds(seed, r, episodes)``; every result records them. Discrete
-actions (Atari) are sampled from the softmax of the logits, as in DT's and LaMo's Atari
-evaluation, each episode from its own generator seeded by its seed and target (64 x seed +
-target index), so an episode does not depend on the batch it runs in; the envs are built by
+actions (Atari) follow ``eval_action``: ``"sample"`` draws from the softmax of the logits (the
+Decision Transformer's Atari evaluation), each episode from its own generator seeded by its seed
+and target (64 x seed + target index), so an episode does not depend on the batch it runs in;
+``"argmax"`` takes the largest logit (LaMo's released Atari code). Every result row records the
+rule (``action_selection``). The envs are built by
 :func:`torchrl_lamo.envs.atari.make_gym_env` (``docs/atari.md``).
+
+Capped episodes: an episode that reaches ``max_episode_steps`` without terminating, where that
+cap is shorter than the task's own horizon (``Task.max_ep_len``: 1,000 MuJoCo steps, 27,000
+Atari agent steps), was cut by the evaluator, not finished: its return is not a game score.
+Each episode records ``truncated`` (True for exactly these), each row the count and share
+(``n_truncated``, ``truncated_share``), and :func:`capped_note` words it for a score line.
 
 Returns: the return-to-go fed to the actor is ``(target - reward so far) / scale``
 (done by the wrapper from TorchRL's ``RewardSum``); an episode's return is the
@@ -44,7 +52,11 @@ from ..modules.inference import LaMoInferenceWrapper
 from ..envs.atari import is_atari_env_id, make_gym_env
 from ..envs.tasks import Task, get_task, parse_targets  # noqa: F401 - re-exported (torchrl_lamo.evaluation)
 
-__all__ = ["Evaluator", "SeededReset", "episode_seeds", "make_eval_env", "parse_targets"]
+__all__ = ["EVAL_ACTIONS", "Evaluator", "SeededReset", "capped_note", "episode_seeds", "make_eval_env",
+           "parse_targets"]
+
+# How a discrete-action policy picks its action in evaluation (continuous actions: the prediction itself).
+EVAL_ACTIONS = ("sample", "argmax")
 
 
 class SeededReset(gym.Wrapper):
@@ -150,6 +162,8 @@ class Evaluator:
             its first call (:func:`torchrl_lamo._utils.compile.compile_policy`: a ``LaMoActor``'s
             ``predict`` as one graph, else ``module.compile()``; idempotent, state-dict keys
             unchanged). The first round then includes the compile of the no-grad graph.
+        eval_action: discrete actions only: ``"sample"`` (from the softmax of the logits, one seeded
+            stream per episode: DT's Atari protocol) or ``"argmax"`` (LaMo's Atari code).
         rank, world_size: a torchrun run splits each round's ``len(targets) * episodes``
             episodes across its ranks (rank ``r`` runs episodes ``r, r + N, ...`` of the
             target-major layout, with their usual seeds) and gathers the returns, so every rank
@@ -180,6 +194,7 @@ class Evaluator:
         compile: bool = False,
         compile_mode: str = "default",
         compile_backend: str = "inductor",
+        eval_action: str = "sample",
         rank: int = 0,
         world_size: int = 1,
     ):
@@ -196,6 +211,9 @@ class Evaluator:
         if self.max_episode_steps < 1:
             raise ValueError(f"max_episode_steps must be >= 1, got {max_episode_steps}.")
         self.seed = int(seed)
+        if eval_action not in EVAL_ACTIONS:
+            raise ValueError(f"eval_action must be one of {', '.join(EVAL_ACTIONS)}, got {eval_action!r}.")
+        self.eval_action = eval_action
         self.device = torch.device(device)
         self.autocast_dtype = autocast_dtype
         self.compile, self.compile_mode, self.compile_backend = bool(compile), compile_mode, compile_backend
@@ -220,6 +238,8 @@ class Evaluator:
         self.obs_dim = math.prod(self.obs_shape)
         self.act_dim = int(space.shape[-1])
         probe.close()
+        # What each row records as its action rule: continuous policies act with their prediction.
+        self.action_selection = self.eval_action if self.discrete else "prediction"
         self.action_low = torch.as_tensor(space.low, dtype=torch.float32)
         self.action_high = torch.as_tensor(space.high, dtype=torch.float32)
 
@@ -231,8 +251,12 @@ class Evaluator:
                  return_rollout: bool = False):
         """Run one round; returns one dict per target return::
 
-            {target_return, mean_return, std_return, normalized_score, normalized_std,
-             mean_length, episodes: [{seed, return, length, normalized_score}], wall_time_s}
+            {target_return, mean_return, std_return, normalized_score, normalized_std, mean_length,
+             n_truncated, truncated_share, max_episode_steps, action_selection,
+             episodes: [{seed, return, length, truncated, normalized_score}], wall_time_s}
+
+        ``truncated``: the episode was cut by ``max_episode_steps`` before the task's own horizon
+        (see the module docstring); its return is then not a full game's.
 
         With ``return_rollout=True`` also the rollout TensorDict ``[n_envs, T]``
         (env ``i`` ran target ``targets[i // episodes]`` with seed ``seeds[i % episodes]``).
@@ -250,13 +274,15 @@ class Evaluator:
             compile_policy(actor, mode=self.compile_mode, backend=self.compile_backend)
         start = time.perf_counter()
         if not self._local:  # more ranks than episodes: this one only gathers
-            returns, lengths, wall = self._gather(np.zeros(0), np.zeros(0, dtype=np.int64),
-                                                  time.perf_counter() - start)
-            results = self._summarise(returns, lengths, seeds, wall, env_steps=int(lengths.sum()))
+            returns, lengths, cut, wall = self._gather(np.zeros(0), np.zeros(0, dtype=np.int64),
+                                                       np.zeros(0, dtype=bool), time.perf_counter() - start)
+            results = self._summarise(returns, lengths, cut, seeds, wall, env_steps=int(lengths.sum()))
             return (results, None) if return_rollout else results
         policy, env = self._policy_and_env(actor)
-        if self.discrete:  # DT/LaMo's Atari protocol samples the action; one stream per episode and target
+        if self.discrete and self.eval_action == "sample":  # DT's Atari protocol: one stream per episode and target
             policy.set_sample_seeds([self._seed_table[j] * 64 + i // self.episodes for j, i in enumerate(self._local)])
+        elif self.discrete:  # LaMo's: the largest logit
+            policy.set_sample_seeds(None)
         was_training = actor.training
         actor.eval()
         autocast = (
@@ -280,23 +306,37 @@ class Evaluator:
                 self.close()
         if td.batch_dims > 2:  # [workers, chunk, T] -> [n_envs, T], env order kept
             td = td.reshape(-1, td.shape[-1])
-        returns, lengths, wall = self._gather(*episode_stats(td), time.perf_counter() - start)
-        results = self._summarise(returns, lengths, seeds, wall, env_steps=int(lengths.sum()))
+        returns, lengths, terminated = episode_stats(td, with_terminated=True)
+        cut = self.capped(lengths, terminated)
+        returns, lengths, cut, wall = self._gather(returns, lengths, cut, time.perf_counter() - start)
+        results = self._summarise(returns, lengths, cut, seeds, wall, env_steps=int(lengths.sum()))
         return (results, td) if return_rollout else results
 
-    def _gather(self, returns: np.ndarray, lengths: np.ndarray, wall: float) -> tuple[np.ndarray, np.ndarray, float]:
-        """All ranks' episode returns and lengths, in the one-process env order, and the round's
-        wall time (its slowest rank's): one collective."""
+    def capped(self, lengths: np.ndarray, terminated: np.ndarray | None) -> np.ndarray:
+        """Which episodes the evaluator's step cap cut: they ran ``max_episode_steps`` steps without
+        terminating, and the cap is shorter than the task's own horizon (an episode that ends at the
+        task's time limit, as every surviving MuJoCo episode does at 1,000, finished its game)."""
+        lengths = np.asarray(lengths)
+        if self.max_episode_steps >= self.task.max_ep_len:
+            return np.zeros(lengths.shape, dtype=bool)
+        hit = lengths >= self.max_episode_steps
+        return hit if terminated is None else hit & ~np.asarray(terminated, dtype=bool)
+
+    def _gather(self, returns: np.ndarray, lengths: np.ndarray, cut: np.ndarray,
+                wall: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+        """All ranks' episode returns, lengths and capped flags, in the one-process env order, and
+        the round's wall time (its slowest rank's): one collective."""
         if self.world_size == 1:
-            return returns, lengths, wall
+            return returns, lengths, cut, wall
         import torch.distributed as dist
 
         parts: list = [None] * self.world_size
-        dist.all_gather_object(parts, (self._local, returns.tolist(), lengths.tolist(), wall))
+        dist.all_gather_object(parts, (self._local, returns.tolist(), lengths.tolist(), cut.tolist(), wall))
         all_returns, all_lengths = np.zeros(self.n_envs), np.zeros(self.n_envs, dtype=np.int64)
-        for ids, r, ln, _ in parts:
-            all_returns[ids], all_lengths[ids] = r, ln
-        return all_returns, all_lengths, float(max(p[3] for p in parts))
+        all_cut = np.zeros(self.n_envs, dtype=bool)
+        for ids, r, ln, c, _ in parts:
+            all_returns[ids], all_lengths[ids], all_cut[ids] = r, ln, c
+        return all_returns, all_lengths, all_cut, float(max(p[4] for p in parts))
 
     def _policy_and_env(self, actor):
         if self._env is None:
@@ -334,11 +374,12 @@ class Evaluator:
             self._env.close()
         self._env = self._policy = None
 
-    def _summarise(self, returns: np.ndarray, lengths: np.ndarray, seeds, wall: float, env_steps: int) -> list[dict]:
+    def _summarise(self, returns: np.ndarray, lengths: np.ndarray, cut: np.ndarray, seeds, wall: float,
+                   env_steps: int) -> list[dict]:
         out = []
         for i, tgt in enumerate(self.targets):
             sl = slice(i * self.episodes, (i + 1) * self.episodes)
-            r, ln = returns[sl], lengths[sl]
+            r, ln, c = returns[sl], lengths[sl], cut[sl]
             norm = self.task.normalized_score(r)
             out.append(
                 {
@@ -348,9 +389,14 @@ class Evaluator:
                     "normalized_score": float(norm.mean()),
                     "normalized_std": float(norm.std()),
                     "mean_length": float(ln.mean()),
+                    "n_truncated": int(c.sum()),
+                    "truncated_share": float(c.mean()),
+                    "max_episode_steps": self.max_episode_steps,
+                    "action_selection": self.action_selection,
                     "episodes": [
-                        {"seed": int(s), "return": float(x), "length": int(n), "normalized_score": float(z)}
-                        for s, x, n, z in zip(seeds, r, ln, norm)
+                        {"seed": int(s), "return": float(x), "length": int(n), "truncated": bool(t),
+                         "normalized_score": float(z)}
+                        for s, x, n, t, z in zip(seeds, r, ln, c, norm)
                     ],
                     "wall_time_s": wall,
                     "env_steps_per_s": env_steps / max(wall, 1e-9),
@@ -359,8 +405,10 @@ class Evaluator:
         return out
 
 
-def episode_stats(td) -> tuple[np.ndarray, np.ndarray]:
-    """Per-env episode return and length from a ``break_when_all_done`` rollout ``[N, T]``."""
+def episode_stats(td, with_terminated: bool = False):
+    """Per-env episode return and length from a ``break_when_all_done`` rollout ``[N, T]`` (and,
+    with ``with_terminated``, whether the env itself terminated the episode at its first ``done``;
+    ``None`` where the env reports no ``terminated``)."""
     done = td.get(("next", "done")).reshape(td.shape[0], td.shape[1])
     if not bool(done.any(-1).all()):
         raise RuntimeError("Some evaluation episodes did not finish; raise the rollout length.")
@@ -368,4 +416,21 @@ def episode_stats(td) -> tuple[np.ndarray, np.ndarray]:
     ep_reward = td.get(("next", "episode_reward")).reshape(td.shape[0], td.shape[1])
     idx = torch.arange(td.shape[0])
     returns = ep_reward[idx, first].double().cpu().numpy()
-    return returns, (first + 1).cpu().numpy()
+    if not with_terminated:
+        return returns, (first + 1).cpu().numpy()
+    term = td.get(("next", "terminated"), None)
+    terminated = None if term is None else term.reshape(td.shape[0], td.shape[1])[idx, first].cpu().numpy()
+    return returns, (first + 1).cpu().numpy(), terminated
+
+
+def capped_note(rows) -> str:
+    """``""``, or a few words for a score line when any of ``rows`` (evaluation result rows, e.g. a
+    run's ``evals``) holds capped episodes: their returns are not full games."""
+    n = sum(int(r.get("n_truncated") or 0) for r in rows)
+    if not n:
+        return ""
+    total = sum(len(r.get("episodes") or ()) for r in rows)
+    caps = sorted({int(r["max_episode_steps"]) for r in rows if r.get("n_truncated") and r.get("max_episode_steps")})
+    cap = f" at {', '.join(f'{c:,}' for c in caps)} steps" if caps else ""
+    return f"includes {n} of {total} episodes capped{cap} (not full games)"
+

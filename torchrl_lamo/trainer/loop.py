@@ -49,6 +49,8 @@ class TrainState:
     evals: list = dataclasses.field(default_factory=list)
     train_log: list = dataclasses.field(default_factory=list)
     extra_evals: list = dataclasses.field(default_factory=list)
+    # Which steps ran on how many processes, up to ``step``: [{from_step, to_step, world_size}].
+    world_segments: list = dataclasses.field(default_factory=list)
 
 
 class GeneratorState:
@@ -133,6 +135,7 @@ class OfflineTrainer:
         self._updated = False
         self._t_step = 0.0
         self._session_steps = 0
+        self._segment_start = 0  # the step this invocation started from (a resume's checkpoint step)
         self._bar = None
         self.last_score: float | None = None
         self.compile_info: dict = {"enabled": False}
@@ -237,6 +240,7 @@ class OfflineTrainer:
             "score_detail": ps,
             "train": {
                 "steps": st.step, "total_steps": self.total_steps, "wall_time_s": wall,
+                "segments": self._world_segments(),
                 "samples_per_s": st.samples / wall if wall > 0 else None,
                 "steps_per_s": st.step / wall if wall > 0 else None,
                 "eval_time_s": st.eval_time_s,
@@ -321,7 +325,7 @@ class OfflineTrainer:
             "optimizer": optimizer_state,
             "scheduler": self.scheduler.state_dict(),
             **streams[0],  # rank 0's, where a one-process run keeps its own
-            "train_state_json": json.dumps(dataclasses.asdict(st)),
+            "train_state_json": json.dumps({**dataclasses.asdict(st), "world_segments": self._world_segments()}),
             "world_size": self.dist.world_size,
         }
         if self.dist.enabled:
@@ -356,10 +360,29 @@ class OfflineTrainer:
                 v.load_state_dict(streams["stateful"][k])
             set_rng_state(streams["rng"])
         self.state = TrainState(**json.loads(saved["train_state_json"]))
+        self._segment_start = self.state.step
+        if not self.state.world_segments and self.state.step > 0:
+            # A checkpoint from before segments were kept records only its writer's world size.
+            self.state.world_segments = [{"from_step": 0, "to_step": self.state.step, "world_size": saved_world,
+                                          "assumed": True}]
         if self.dist.is_main and self.logger is not None:
             # The steps after this checkpoint are trained (and logged) again: cut their old rows.
             st = self.state
             trim_csv_scalars(self.logger, st.step, any(e["step"] == st.step for e in st.evals))
+
+    def _world_segments(self) -> list[dict]:
+        """The saved segments, then this invocation's steps on ``world_size`` processes (merged
+        into the last segment when that ran on as many)."""
+        st, world = self.state, self.dist.world_size
+        segments = [dict(s) for s in st.world_segments]
+        if st.step > self._segment_start:
+            last = segments[-1] if segments else None
+            if last and last["world_size"] == world and last["to_step"] == self._segment_start \
+                    and not last.get("assumed"):
+                last["to_step"] = st.step
+            else:
+                segments.append({"from_step": self._segment_start, "to_step": st.step, "world_size": world})
+        return segments
 
     # ------------------------------------------------------------------ signals
     def _install_signal_handlers(self) -> dict:

@@ -15,18 +15,25 @@ __all__ = ["paper_score", "plot_curve"]
 def paper_score(evals: list[dict], total_steps: int, window: float = 0.2) -> dict[str, Any]:
     """The paper's score: per target, the mean normalised score over the evaluations in the
     last ``window`` fraction of training (``step > (1 - window) * total_steps``; the last
-    evaluation alone if none falls there); ``score`` is the best target's value."""
+    evaluation alone if none falls there); ``score`` is the best target's value.
+
+    ``capped_note`` is ``""``, or says how many of the episodes behind ``score`` the evaluator's
+    step cap cut (:func:`torchrl_lamo.evaluation.capped_note`): such a score is not one of full games."""
+    from ..evaluation.evaluator import capped_note
+
     if not evals:
-        return {"score": None, "best_target": None, "per_target": {}, "window_start_step": None}
+        return {"score": None, "best_target": None, "per_target": {}, "window_start_step": None, "capped_note": ""}
     start = (1.0 - window) * total_steps
     per_target: dict[str, float] = {}
+    used: dict[str, list[dict]] = {}
     for tgt in sorted({e["target_return"] for e in evals}):
         rows = [e for e in evals if e["target_return"] == tgt]
         inside = [e for e in rows if e["step"] > start] or [max(rows, key=lambda e: e["step"])]
         per_target[f"{float(tgt):g}"] = float(np.mean([e["normalized_score"] for e in inside]))
+        used[f"{float(tgt):g}"] = inside
     best = max(per_target, key=per_target.get)
     return {"score": per_target[best], "best_target": float(best), "per_target": per_target,
-            "window_start_step": start}
+            "window_start_step": start, "capped_note": capped_note(used[best])}
 
 
 def plot_curve(results: dict, path: str | os.PathLike) -> None:

@@ -70,11 +70,17 @@ class OfflineSession:
         # Only rank 0 owns (locks, writes) the run folder; the others learn its path, or its error.
         self.run = self.dist.main_first(lambda: self._open_run_dir() if self.dist.is_main else None)
         self.run_path = Path(cfg.out)
+        # On --resume, the data the run started on (pinned in its folder): another id or other content is refused.
+        pinned = self.run.pinned_data() if self.run is not None and cfg.resume else None
         # Rank 0 first: it generates a missing dataset while the others wait, then they read it.
         self.data, self.dataset_info = self.dist.main_first(lambda: load_offline_data(
             cfg.dataset, self.task, ratio=cfg.ratio, seed=cfg.seed, context_len=cfg.context_len,
             batch_size=self.batch_size, generate_transitions=cfg.generate_transitions, data_seed=cfg.data_seed,
-            progress=cfg.progress))
+            progress=cfg.progress, pinned=pinned, run_path=cfg.out))
+        if self.run is not None and not (pinned or {}).get("fingerprint"):
+            self.run.pin_data({"dataset": cfg.dataset, "resolved_id": self.data.dataset_id,
+                               "fingerprint": self.dataset_info["fingerprint"], "ratio": cfg.ratio, "seed": cfg.seed,
+                               "pinned_at": "resume" if cfg.resume else "start"})
         if self.dist.rank > 0:
             # Same kept trajectories on every rank (the subsampling uses cfg.seed), own segment stream.
             self.data.generator.manual_seed(self.seed)
@@ -86,12 +92,15 @@ class OfflineSession:
         if note:  # printed, and kept in results.json's dataset entry
             self.print(note, file=sys.stderr)
             self.dataset_info["warning"] = note
+        if self.dataset_info.get("note"):  # a dataset accepted on its dimensions alone (no env id): kept too
+            self.print(self.dataset_info["note"], file=sys.stderr)
         self.name = f"{out_prefix or algorithm}-{cfg.env}"
         self.logger = make_logger(cfg.logger, self.run.path, self.name) if self.dist.is_main else None
 
     def _open_run_dir(self) -> RunDir:
         cfg = self.cfg
-        run = RunDir(cfg.out, overwrite=cfg.overwrite, resume=bool(cfg.resume))
+        run = RunDir(cfg.out, overwrite=cfg.overwrite, resume=bool(cfg.resume), algorithm=self.algorithm,
+                     logs=cfg.logger not in (None, "", "none"))
         if not cfg.resume:
             run.write_config(config_to_yaml(cfg))
         return run
@@ -137,6 +146,7 @@ class OfflineSession:
                          context_len=cfg.context_len if context_len is None else context_len,
                          obs_loc=self.data.obs_loc, obs_scale=self.data.obs_scale,
                          return_scale=self.data.return_scale, max_episode_steps=cfg.eval_max_steps, seed=cfg.seed,
+                         eval_action=getattr(cfg, "eval_action", "sample"),  # LaMo's Config has it (Atari protocol)
                          device=self.device, autocast_dtype=self.autocast_dtype, workers=cfg.eval_workers,
                          # FSDP: every forward is a collective, so every rank runs every episode
                          rank=0 if cfg.fsdp else self.dist.rank, world_size=1 if cfg.fsdp else self.dist.world_size,
@@ -221,6 +231,7 @@ class OfflineSession:
             d = results["score_detail"]
             print(f"score {results['score']:.1f} (best target {d['best_target']:g}; per target "
                   + ", ".join(f"{k}: {v:.1f}" for k, v in d["per_target"].items())
+                  + (f"; {d['capped_note']}" if d.get("capped_note") else "")
                   + f") | wall {time.perf_counter() - self.t_start:.0f} s | {self.run_path}")
         return results
 
