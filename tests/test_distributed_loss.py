@@ -107,3 +107,38 @@ def test_one_process_loss_is_bit_for_bit_the_plain_masked_mean(case):
                                                reduction="none").reshape(mask.shape)
         want = torch.where(mask, ce, torch.zeros_like(ce)).sum() / mask.sum().clamp_min(1)
     assert torch.equal(out["loss_action"].detach(), want.detach())
+
+
+# ---------------------------------------------------------------------------- 2. world-size record
+@pytest.mark.slow
+@needs_torchrun
+def test_a_resume_on_another_world_size_records_which_steps_ran_on_how_many(data_root, tmp_path):
+    from _tiny_minari import load_example
+
+    out = tmp_path / "dt"
+    _check(_torchrun([str(REPO / "examples" / "offline_dt.py"), "--preset", "smoke", "--stop-after", "3",
+                      "--threads", "1", "--no-progress", "--out", str(out)]))
+    state = torch.load(out / "checkpoint_state.pt", weights_only=True)
+    first = [{"from_step": 0, "to_step": 3, "world_size": 2}]
+    assert json.loads(state["train_state_json"])["world_segments"] == first  # kept in the checkpoint
+    assert json.loads((out / "results.json").read_text())["train"]["segments"] == first
+    res = load_example("offline_dt").main(["--resume", str(out), "--no-progress", "--threads", "1"])
+    both = first + [{"from_step": 3, "to_step": 6, "world_size": 1}]
+    assert res["finished"] and res["train"]["segments"] == both
+    assert json.loads((out / "results.json").read_text())["train"]["segments"] == both
+    assert res["config"]["distributed"]["world_size"] == 1  # this invocation's; the segments are the run's
+
+
+def test_one_process_run_is_one_segment_and_a_same_world_resume_extends_it():
+    from torchrl_lamo.trainer.loop import OfflineTrainer, TrainState
+
+    t = OfflineTrainer.__new__(OfflineTrainer)
+    from torchrl_lamo._utils.distributed import DistInfo
+
+    t.dist, t.state, t._segment_start = DistInfo(), TrainState(step=7), 0
+    assert t._world_segments() == [{"from_step": 0, "to_step": 7, "world_size": 1}]
+    t.state = TrainState(step=9, world_segments=[{"from_step": 0, "to_step": 4, "world_size": 1}])
+    t._segment_start = 4
+    assert t._world_segments() == [{"from_step": 0, "to_step": 9, "world_size": 1}]
+    t.dist = DistInfo(rank=0, world_size=4)
+    assert t._world_segments()[-1] == {"from_step": 4, "to_step": 9, "world_size": 4}
