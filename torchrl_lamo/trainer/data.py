@@ -1,24 +1,54 @@
 """The offline data of a run: the dataset resolved (or generated, only when asked and only under
-its own name) and ratio-subsampled into a :class:`~torchrl_lamo.datasets.LaMoReplayBuffer`."""
+its own name), checked against the task, and ratio-subsampled into a
+:class:`~torchrl_lamo.datasets.LaMoReplayBuffer`.
+
+Checked before any training:
+
+* the env the dataset was recorded on (Minari metadata ``env_spec``, else the task its id names)
+  is ``--env``'s: walker2d data never trains and evaluates on HalfCheetah, whose dimensions agree;
+* its observation and action dimensions are those of ``--env``'s spaces (a dataset without an env
+  id is accepted on its dimensions, with a note printed and kept in ``results.json``);
+* on ``--resume``, the dataset is the one the run started on: the name resolves to the same id
+  (checked before loading) and the kept data have the same content fingerprint
+  (:func:`~torchrl_lamo.datasets.fingerprint.data_fingerprint`), else :class:`DataChangedError`.
+"""
 
 from __future__ import annotations
 
+import functools
+import json
+
 from .._utils.errors import UsageError
 from ..datasets import LaMoReplayBuffer
+from ..datasets.fingerprint import data_fingerprint
 from ..datasets.frames import FrameReplayBuffer
-from ..datasets.resolve import ensure_dataset
+from ..datasets.resolve import ensure_dataset, resolve_dataset
 from ..envs.tasks import Task, get_task
 
-__all__ = ["load_offline_data", "small_data_warning"]
+__all__ = ["load_offline_data", "small_data_warning", "env_dims", "DataChangedError", "DataMismatchError"]
 
 # Below this many kept trajectories a ratio of a dataset smaller than the canonical one is a
 # different regime from the paper's ratio of D4RL's 1M transitions: say so.
 FEW_TRAJECTORIES = 5
 
 
+class DataMismatchError(UsageError):
+    """The dataset was recorded on another env, or its dimensions are not the task's."""
+
+
+class DataChangedError(UsageError):
+    """``--resume``: the dataset is not the one the run started on."""
+
+
 def load_offline_data(dataset: str, task: Task, *, ratio: float, seed: int, context_len: int, batch_size: int,
-                      generate_transitions: int | None = None, data_seed: int = 0, progress: bool = True):
-    """Returns ``(buffer, {"generated_this_run": bool, "generation_time_s": float, "resolved": id})``."""
+                      generate_transitions: int | None = None, data_seed: int = 0, progress: bool = True,
+                      pinned: dict | None = None, run_path=None):
+    """Returns ``(buffer, info)``; ``info`` holds ``generated_this_run``, ``generation_time_s``,
+    ``resolved`` (the name or id that was loaded), ``fingerprint``, ``env_check`` and, for a dataset
+    that records no env id, ``note``.
+
+    ``pinned`` (on ``--resume``: what :meth:`RunDir.pinned_data` read from the run folder ``run_path``)
+    makes a dataset that resolves to another id, or holds other data, a :class:`DataChangedError`."""
     try:
         dtask = get_task(dataset)
     except ValueError:
@@ -27,13 +57,120 @@ def load_offline_data(dataset: str, task: Task, *, ratio: float, seed: int, cont
         raise UsageError(f"--dataset {dataset} is a {dtask.name} dataset but --env is {task.name}; make them match.")
     name, generated, gen_time = ensure_dataset(dataset, task=task, generate_transitions=generate_transitions,
                                                data_seed=data_seed, progress=progress)
+    try:  # a path lookup: the id is compared before any data is read
+        resolved = resolve_dataset(name, allow_download=False)
+    except Exception:  # noqa: BLE001 - the buffer below raises the datasets package's own error
+        resolved = None
+    if pinned and resolved is not None:
+        _check_same_id(pinned, resolved, dataset, run_path)
+    env_check = _check_recorded_env(resolved, dataset, task)
     # Atari: single frames stacked at sampling time (FrameReplayBuffer, torchrl_lamo/datasets/frames.py)
     buffer_cls = FrameReplayBuffer if task.is_atari else LaMoReplayBuffer
     rb = buffer_cls(name, ratio=ratio, seed=seed, context_len=context_len, batch_size=batch_size,
                     allow_download=generate_transitions is None)
     if rb.task is not None and rb.task.name != task.name:
-        raise UsageError(f"--dataset {dataset} holds {rb.task.name} data but --env is {task.name}.")
-    return rb, {"generated_this_run": generated, "generation_time_s": gen_time, "resolved": name}
+        raise DataMismatchError(f"--dataset {dataset} ({rb.dataset_id}) holds {rb.task.name} data but --env is "
+                                f"{task.name}; pass a {task.name} dataset or --env {rb.task.name}.")
+    _check_dims(rb, dataset, task, env_check)
+    fingerprint = data_fingerprint(rb)
+    if pinned:
+        _check_same_content(pinned, rb, fingerprint, dataset, run_path)
+    info = {"generated_this_run": generated, "generation_time_s": gen_time, "resolved": name,
+            "fingerprint": fingerprint, "env_check": env_check}
+    if not env_check["matches"] and rb.task is None:
+        recorded = env_check["recorded_env_id"]
+        what = f"records env {recorded}, not {task.env_id}" if recorded else "records no env id"
+        info["note"] = (f"note: --dataset {dataset} ({rb.dataset_id}) {what}; it was accepted for --env {task.name} "
+                        f"on its dimensions alone (observation {rb.obs_dim}, action {rb.act_dim}): make sure it "
+                        f"was recorded on {task.env_id}.")
+        env_check["note"] = info["note"]
+    return rb, info
+
+
+# ---------------------------------------------------------------------- env and dimensions
+@functools.lru_cache(maxsize=None)
+def env_dims(env_id: str) -> tuple[int, int]:
+    """``(obs_dim, act_dim)`` of the env the evaluator runs (``act_dim``: the number of actions of a
+    discrete space), read from one probe instance."""
+    import math
+
+    import gymnasium as gym
+
+    from ..envs.atari import make_gym_env
+
+    env = make_gym_env(env_id)
+    try:
+        obs, act = env.observation_space, env.action_space
+        act_dim = int(act.n) if isinstance(act, gym.spaces.Discrete) else int(act.shape[-1])
+        return int(math.prod(obs.shape)), act_dim
+    finally:
+        env.close()
+
+
+def _recorded_env_id(resolved) -> str | None:
+    """The env id a Minari dataset records (``env_spec`` of its metadata), or ``None``."""
+    try:
+        meta = json.loads((resolved.path / "data" / "metadata.json").read_text())
+        spec = meta.get("env_spec") if isinstance(meta, dict) else None
+        spec = json.loads(spec) if isinstance(spec, str) else spec
+        env_id = spec.get("id") if isinstance(spec, dict) else None
+    except Exception:  # noqa: BLE001 - unreadable metadata is reported by the loader
+        return None
+    return env_id if isinstance(env_id, str) and env_id.strip() else None
+
+
+def _check_recorded_env(resolved, dataset: str, task: Task) -> dict:
+    """The dataset's env id against ``task``'s; returns what was compared (kept in ``results.json``)."""
+    env_id = _recorded_env_id(resolved) if resolved is not None else None
+    out = {"recorded_env_id": env_id, "task_env_id": task.env_id, "matches": False}
+    if env_id is None:
+        return out
+    try:
+        recorded = get_task(env_id)
+    except ValueError:
+        recorded = None  # an env this package does not know: the dimensions decide, with a note below
+    # Tasks sharing one env (the three Kitchen datasets) are told apart by their dataset ids.
+    if recorded is not None and recorded.env_id != task.env_id:
+        raise DataMismatchError(
+            f"--dataset {dataset} ({resolved.dataset_id}) was recorded on {env_id} ({recorded.name}) but --env "
+            f"{task.name} runs {task.env_id}; pass a {task.name} dataset or --env {recorded.name}.")
+    out["matches"] = recorded is not None
+    return out
+
+
+def _check_dims(rb, dataset: str, task: Task, env_check: dict) -> None:
+    try:
+        obs_dim, act_dim = env_dims(task.env_id)
+    except Exception as err:  # noqa: BLE001 - an env that cannot be built fails at the evaluator, before training
+        env_check["env_dims"] = f"unavailable ({type(err).__name__})"
+        return
+    env_check.update(env_obs_dim=obs_dim, env_act_dim=act_dim, data_obs_dim=rb.obs_dim, data_act_dim=rb.act_dim)
+    if (rb.obs_dim, rb.act_dim) != (obs_dim, act_dim):
+        recorded = env_check.get("recorded_env_id") or "no env id"
+        raise DataMismatchError(
+            f"--dataset {dataset} ({rb.dataset_id}, recorded on {recorded}) has observation {rb.obs_dim} / action "
+            f"{rb.act_dim} dimensions but --env {task.name} ({task.env_id}) has {obs_dim} / {act_dim}; pass a "
+            f"{task.name} dataset, or the --env it was recorded on.")
+
+
+# ---------------------------------------------------------------------- resume: the same data
+def _check_same_id(pinned: dict, resolved, dataset: str, run_path) -> None:
+    was = pinned.get("resolved_id")
+    if was and was != resolved.dataset_id:
+        fp = f" (fingerprint {pinned['fingerprint'][:12]})" if pinned.get("fingerprint") else ""
+        raise DataChangedError(
+            f"--resume {run_path}: the run trained on {was}{fp}, but --dataset {dataset} now resolves to "
+            f"{resolved.dataset_id} ({resolved.path}); resuming would mix two datasets: move {resolved.path} aside "
+            "while this run finishes, or start a new run with --out.")
+
+
+def _check_same_content(pinned: dict, rb, fingerprint: str, dataset: str, run_path) -> None:
+    was = pinned.get("fingerprint")
+    if was and was != fingerprint:
+        raise DataChangedError(
+            f"--resume {run_path}: the data of {rb.dataset_id} changed since the run started (fingerprint "
+            f"{was[:12]} then, {fingerprint[:12]} now: other data under the same id, or another ratio/seed); "
+            "resuming would mix two datasets: restore the run's dataset, or start a new run with --out.")
 
 
 def small_data_warning(rb, task: Task) -> str | None:
