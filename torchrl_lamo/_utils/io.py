@@ -1,6 +1,11 @@
 """The one atomic-write helper: every file the package saves goes through a temporary file
 in the same folder, is fsync'ed, gets the permissions a plain ``open(..., "w")`` would give,
-and is moved into place with ``os.replace``. A reader never sees a half-written file."""
+and is moved into place with ``os.replace``. A reader never sees a half-written file.
+
+A write that fails (disk full, read-only file system, file-size limit) raises ``OSError`` with
+its ``errno`` and the final path as ``filename`` (not the temporary one), and leaves no
+temporary file; the file it would have replaced is untouched. JSON is strict (no ``NaN`` or
+``Infinity``, which ``json.loads`` of other languages rejects): see :func:`to_json`."""
 
 from __future__ import annotations
 
@@ -13,7 +18,7 @@ from pathlib import Path
 from typing import Any
 
 __all__ = ["atomic_path", "atomic_write_bytes", "atomic_write_json", "atomic_torch_save", "atomic_safetensors",
-           "to_json", "umask_mode"]
+           "to_json", "strict_json_value", "umask_mode", "NON_FINITE_KEY"]
 
 
 def umask_mode() -> int:
@@ -30,17 +35,21 @@ def atomic_path(path: str | os.PathLike, suffix: str = ".tmp") -> Iterator[Path]
     For writers that want a file name (``torch.save``, ``fig.savefig``, h5py); ``suffix``
     keeps the extension some of them look at."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix, dir=path.parent)
-    os.close(fd)
+    tmp = None
     try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix, dir=path.parent)
+        os.close(fd)
         yield Path(tmp)
         with open(tmp, "rb+") as f:
             os.fsync(f.fileno())
         os.chmod(tmp, umask_mode())
         os.replace(tmp, path)
+    except OSError as err:
+        # Name the file the caller asked for: the temporary name means nothing to a user.
+        raise OSError(err.errno, err.strerror or str(err), str(path)) from err
     finally:
-        if os.path.exists(tmp):
+        if tmp is not None and os.path.exists(tmp):
             os.remove(tmp)
 
 
@@ -65,8 +74,42 @@ def _json_default(o: Any):
     raise TypeError(f"not JSON serialisable: {type(o).__name__}")
 
 
+NON_FINITE_KEY = "non_finite"
+
+
+def strict_json_value(obj: Any, path: str = "", found: list[str] | None = None) -> Any:
+    """``obj`` with every non-finite float (NaN, +-inf; Python, NumPy or 0-d torch) replaced by
+    ``None``; the replaced entries' paths (``evals[0].mean_return``) are appended to ``found``."""
+    import math
+
+    if isinstance(obj, bool) or obj is None or isinstance(obj, (int, str)):
+        return obj
+    if isinstance(obj, float):
+        if math.isfinite(obj):
+            return obj
+        if found is not None:
+            found.append(path or "<value>")
+        return None
+    if isinstance(obj, dict):
+        return {k: strict_json_value(v, f"{path}.{k}" if path else str(k), found) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [strict_json_value(v, f"{path}[{i}]", found) for i, v in enumerate(obj)]
+    try:
+        converted = _json_default(obj)
+    except TypeError:
+        return obj  # json.dumps names the type
+    return strict_json_value(converted, path, found)
+
+
 def to_json(obj: Any) -> str:
-    return json.dumps(obj, indent=2, default=_json_default) + "\n"
+    """Strict JSON (``allow_nan=False``): a non-finite float is written as ``null``, never as
+    ``NaN``/``Infinity``, and never silently: a top-level mapping gets the key ``"non_finite"``
+    listing the paths of the values it replaced."""
+    found: list[str] = []
+    clean = strict_json_value(obj, "", found)
+    if found and isinstance(clean, dict):
+        clean[NON_FINITE_KEY] = sorted(set(clean.get(NON_FINITE_KEY) or []) | set(found))
+    return json.dumps(clean, indent=2, allow_nan=False, default=_json_default) + "\n"
 
 
 def atomic_write_json(path: str | os.PathLike, obj: Any) -> None:
@@ -77,7 +120,29 @@ def atomic_torch_save(obj: Any, path: str | os.PathLike) -> None:
     import torch
 
     with atomic_path(path, suffix=".pt") as tmp:
-        torch.save(obj, tmp)
+        try:
+            torch.save(obj, tmp)
+        except RuntimeError as err:
+            raise _failed_write(tmp, err) from err
+
+
+def _failed_write(tmp: Path, err: RuntimeError) -> BaseException:
+    """torch's zip writer reports a failed write (disk full, file-size limit, I/O error) as
+    ``unexpected pos A vs B`` or ``PytorchStreamWriter failed writing file``, without the
+    ``errno``: write to the same file from Python to learn it. Any other error is returned as is."""
+    text = str(err)
+    if "unexpected pos" not in text and "failed writing" not in text:
+        return err
+    try:
+        with open(tmp, "ab") as f:
+            f.write(b"\0" * (1 << 20))
+            f.flush()
+            os.fsync(f.fileno())
+    except OSError as probe:
+        return OSError(probe.errno, probe.strerror, str(tmp))
+    import errno
+
+    return OSError(errno.EIO, f"the write failed ({text.splitlines()[0][:120]})", str(tmp))
 
 
 def atomic_safetensors(tensors: dict, path: str | os.PathLike, metadata: dict[str, str] | None = None) -> None:
