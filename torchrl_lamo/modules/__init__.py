@@ -1,6 +1,14 @@
 """The model side of LaMo: LM backbones (loading, LoRA), the actor, and its env-stepping wrapper."""
 
-from .actor import LaMoActor, LaMoConfig, MLPActionHead, ResidualMLPEmbedding
+from .actor import (
+    LaMoActor,
+    LaMoConfig,
+    LaMoNetwork,
+    MLPActionHead,
+    ResidualMLPEmbedding,
+    find_lamo_network,
+    make_probabilistic_actor,
+)
 from .backbones import (
     OFFLINE_BACKBONES,
     SMOLLM2_NAME,
@@ -12,6 +20,7 @@ from .backbones import (
 )
 from .inference import LaMoInferenceWrapper
 
-__all__ = ["LaMoActor", "LaMoConfig", "MLPActionHead", "ResidualMLPEmbedding", "OFFLINE_BACKBONES", "SMOLLM2_NAME",
+__all__ = ["LaMoActor", "LaMoConfig", "LaMoNetwork", "make_probabilistic_actor", "find_lamo_network", "MLPActionHead",
+           "ResidualMLPEmbedding", "OFFLINE_BACKBONES", "SMOLLM2_NAME",
            "BackboneConfig", "LanguageBackbone", "load_backbone", "load_tokenizer", "smollm2_gguf_path",
            "LaMoInferenceWrapper"]

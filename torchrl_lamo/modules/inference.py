@@ -2,9 +2,17 @@
 
 The actor is any TensorDict module that reads a ``[*B, K]`` context (``return_to_go``,
 ``observation``, ``action``, ``timestep``, ``mask``; it may ignore some) and writes
-``action_pred`` ``[*B, K, act_dim]``: a :class:`~torchrl_lamo.LaMoActor`, TorchRL's
-``DTActor`` in its ``ProbabilisticActor`` (run in deterministic mode), or a BC network in a
-``TensorDictModule``. No adapter is needed.
+``action_pred`` ``[*B, K, act_dim]``: a :class:`~torchrl_lamo.LaMoActor`, a
+:class:`~torchrl_lamo.LaMoNetwork` in a ``TensorDictModule``, a stochastic LaMo actor in its
+``ProbabilisticActor`` (:func:`~torchrl_lamo.make_probabilistic_actor`), TorchRL's ``DTActor``
+in its ``ProbabilisticActor``, or a BC network in a ``TensorDictModule``. No adapter is needed.
+
+Exploration follows TorchRL's ``set_exploration_type``: under ``ExplorationType.RANDOM`` (what
+a collector sets by default) a stochastic actor samples its action; under ``DETERMINISTIC``
+(and when nothing is set, which is how the evaluator runs) it gives its deterministic action.
+A deterministic actor gives the same action in every mode. Gradients follow the caller's
+grad mode (run rollouts under ``torch.no_grad()``, as collectors and the evaluator do); only
+the context carried from step to step is always detached, so no graph spans two steps.
 
 The policy keeps a rolling context of the last ``K`` steps per environment. The
 context lives *in the tensordict* (under ``"lamo_context"``), declared to the env by
@@ -27,7 +35,7 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torchrl.data import Composite, Unbounded
-from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.envs.utils import ExplorationType, exploration_type, set_exploration_type
 from torchrl.envs.transforms import (
     Compose,
     DoubleToFloat,
@@ -92,6 +100,14 @@ class LaMoInferenceWrapper(TensorDictModuleBase):
             raise ValueError(f"return_scale must be > 0, got {return_scale}.")
         self.actor = actor
         cfg = getattr(actor, "config", None)
+        if cfg is None and isinstance(actor, torch.nn.Module):  # a LaMoNetwork inside TorchRL wrappers
+            from .actor import find_lamo_network
+
+            net = find_lamo_network(actor)
+            cfg = net.config if net is not None else None
+        if cfg is None and (obs_dim is None or act_dim is None):
+            raise ValueError("LaMoInferenceWrapper: pass obs_dim=... and act_dim=... for an actor without a LaMo "
+                             "config.")
         self.obs_dim = int(obs_dim if obs_dim is not None else cfg.obs_dim)
         # Frames keep their shape in the context ([K, C, H, W]); vectors are [K, obs_dim].
         shape = obs_shape if obs_shape is not None else getattr(cfg, "obs_shape", None) if obs_dim is None else None
@@ -178,8 +194,18 @@ class LaMoInferenceWrapper(TensorDictModuleBase):
         return Compose(*transforms)
 
     # ------------------------------------------------------------------ policy
-    @torch.no_grad()
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        with torch.no_grad():  # the carried context never holds a graph
+            new_ctx = self._next_context(tensordict)
+        # The ambient exploration type, deterministic when none is set (as before for evaluation).
+        mode = exploration_type()
+        with set_exploration_type(mode if mode is not None else ExplorationType.DETERMINISTIC):
+            # The actor reads a copy: it must not write its prediction into the carried context.
+            pred = self.actor(new_ctx.clone(False)).get(self.action_pred_key)
+        return self._write_action(tensordict, new_ctx, pred)
+
+    def _next_context(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """The context with this step pushed in (its action slot 0 until the action is chosen)."""
         ctx = tensordict.get(self.context_key)
         obs = tensordict.get(self.observation_key)
         device = obs.device
@@ -202,9 +228,11 @@ class LaMoInferenceWrapper(TensorDictModuleBase):
             mask=_push(ctx.get("mask"), torch.ones(batch_shape, dtype=torch.bool, device=device), nb),
             batch_size=ctx.batch_size,
         )
-        # The actor reads a copy: it must not write its prediction into the carried context.
-        with set_exploration_type(ExplorationType.DETERMINISTIC):
-            pred = self.actor(new_ctx.clone(False)).get(self.action_pred_key)
+        return new_ctx
+
+    def _write_action(self, tensordict: TensorDictBase, new_ctx: TensorDictBase, pred: torch.Tensor
+                      ) -> TensorDictBase:
+        device = new_ctx.get("observation").device
         action = pred[..., -1, :].to(torch.float32)
         if self.discrete:
             if self.sample_generators is None:
@@ -215,7 +243,7 @@ class LaMoInferenceWrapper(TensorDictModuleBase):
                     raise ValueError(f"{len(self.sample_generators)} sample seeds for {probs.shape[0]} envs.")
                 index = torch.cat([torch.multinomial(p, 1, generator=g) for p, g in zip(probs, self.sample_generators)])
                 index = index.reshape(action.shape[:-1]).to(device)
-            new_ctx.get("action")[..., -1] = index
+            new_ctx.get("action")[..., -1] = index.detach()
             action = torch.nn.functional.one_hot(index, self.act_dim).to(torch.float32) if self.one_hot else index
             tensordict.set(self.action_key, action)
             tensordict.set(("next", self.context_key), new_ctx)
@@ -224,7 +252,7 @@ class LaMoInferenceWrapper(TensorDictModuleBase):
             low = None if self.action_low is None else self.action_low.to(device)
             high = None if self.action_high is None else self.action_high.to(device)
             action = action.clamp(low, high)
-        new_ctx.get("action")[..., -1, :] = action
+        new_ctx.get("action")[..., -1, :] = action.detach()
         tensordict.set(self.action_key, action)
         tensordict.set(("next", self.context_key), new_ctx)
         return tensordict
