@@ -7,12 +7,12 @@ from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from tensordict.nn import dispatch
+from tensordict.nn import TensorDictModuleBase, dispatch
 from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule
 
 from .._utils.distributed import data_parallel_world, valid_share
-from ..modules.actor import LaMoActor
+from ..modules.actor import LaMoActor, find_lamo_network
 
 __all__ = ["LaMoLoss"]
 
@@ -36,7 +36,13 @@ class LaMoLoss(LossModule):
     the ranks' values (what the trainer logs) is the global batch's masked mean.
 
     Args:
-        actor_network: the :class:`LaMoActor` being trained.
+        actor_network: the actor being trained: a :class:`LaMoActor`, or any TensorDict module
+            that writes the prediction key (``action_pred``; ``loss.set_keys(action_pred=...)``), e.g.
+            a :class:`~torchrl_lamo.LaMoNetwork` in a ``TensorDictModule`` or a stochastic one in
+            its ``ProbabilisticActor`` (trained on its deterministic action). The language term
+            needs a LaMo network inside it (its backbone); the alignment term a :class:`LaMoActor`.
+        action_space: ``"continuous"`` (masked MSE) or ``"discrete"`` (masked cross-entropy);
+            default: the LaMo network's config, else ``"continuous"``.
         lm_weight: lambda, the language-term weight (paper: 0, 0.1 or 1). With 0 no
             language forward runs at all.
         language_batches: an iterable of ``LongTensor [n, T]`` token blocks (for
@@ -91,17 +97,32 @@ class LaMoLoss(LossModule):
 
     def __init__(
         self,
-        actor_network: LaMoActor,
+        actor_network: TensorDictModuleBase,
         *,
         lm_weight: float = 0.0,
         language_batches: Iterable[torch.Tensor] | None = None,
         lm_chunk_size: int = 1024,
         alignment_weight: float = 0.0,
         alignment_centers: torch.Tensor | None = None,
+        action_space: str | None = None,
     ):
         super().__init__()
-        if not isinstance(actor_network, LaMoActor):
-            raise TypeError(f"LaMoLoss needs a LaMoActor, got {type(actor_network).__name__}.")
+        if not (isinstance(actor_network, torch.nn.Module) and hasattr(actor_network, "in_keys")
+                and hasattr(actor_network, "out_keys")):
+            raise TypeError(f"LaMoLoss needs a LaMoActor or another TensorDict module (in_keys/out_keys) writing the "
+                            f"prediction, got {type(actor_network).__name__}; wrap a tensor module in "
+                            "tensordict.nn.TensorDictModule.")
+        network = find_lamo_network(actor_network)
+        if action_space is None:
+            action_space = network.config.action_space if network is not None else "continuous"
+        if action_space not in ("continuous", "discrete"):
+            raise ValueError(f"action_space must be 'continuous' or 'discrete', got {action_space!r}.")
+        self.action_space = action_space
+        if lm_weight > 0 and network is None:
+            raise ValueError("lm_weight > 0 needs a LaMo network inside actor_network (the language term runs "
+                             "through its backbone).")
+        if alignment_weight > 0 and not isinstance(actor_network, LaMoActor):
+            raise ValueError("alignment_weight > 0 needs a LaMoActor as actor_network (the term reads its tokens).")
         if lm_weight < 0:
             raise ValueError(f"lm_weight must be >= 0, got {lm_weight}.")
         # A plain submodule (not functionalised): the LM's tied weights and peft layers
@@ -150,7 +171,11 @@ class LaMoLoss(LossModule):
                 tensordict.get(k["timestep"]), tensordict.get(k["mask"], None), return_tokens=True)
         else:
             # Predict only on a shallow copy so the caller's batch is not mutated.
-            pred = self.actor_network(tensordict.copy()).get(self.tensor_keys.action_pred)
+            written = self.actor_network(tensordict.copy())
+            if self.tensor_keys.action_pred not in written.keys(include_nested=True):
+                raise KeyError(f"LaMoLoss: the actor wrote no {self.tensor_keys.action_pred!r} (its out_keys: "
+                               f"{list(self.actor_network.out_keys)}); set loss.set_keys(action_pred=...) to its key.")
+            pred = written.get(self.tensor_keys.action_pred)
         # The loss is fp32 even under bf16 autocast (CPU autocast leaves a hand-written MSE in bf16).
         pred = pred.float()
         target = tensordict.get(self.tensor_keys.action_target)
@@ -160,7 +185,7 @@ class LaMoLoss(LossModule):
         mask = mask.to(pred.device).bool()
         n_valid = mask.sum()
         share = self._valid_share(n_valid)  # None on one process: each mean over this batch alone
-        if self.actor_network.config.action_space == "discrete":
+        if self.action_space == "discrete":
             loss_action = _masked_cross_entropy(pred, target, mask, share)
         else:
             err = (pred - target.float()).pow(2).sum(-1)
@@ -174,7 +199,7 @@ class LaMoLoss(LossModule):
         if self.lm_weight > 0:
             ids = self._language_batch(tensordict)
             ids = ids.to(pred.device, non_blocking=True)
-            ce = self.actor_network.backbone.language_loss(ids, chunk_size=self.lm_chunk_size)
+            ce = find_lamo_network(self.actor_network).backbone.language_loss(ids, chunk_size=self.lm_chunk_size)
             out.set("loss_language", self.lm_weight * ce)
             out.set("language_ce", ce.detach())
         else:
