@@ -22,7 +22,7 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 from dataclasses import dataclass, field  # noqa: E402
 
 from torchrl_lamo._utils.runtime import cuda_present  # noqa: E402
-from torchrl_lamo.trainer.config import BaseConfig, cli, parse_config  # noqa: E402
+from torchrl_lamo.trainer.config import BaseConfig, UsageError, cli, parse_config  # noqa: E402
 
 
 @dataclass
@@ -36,6 +36,12 @@ class Config(BaseConfig):
     adam_eps: float = field(default=1e-8, metadata={"help": "AdamW eps"})
     warmup_steps: int = field(default=1, metadata={"help": "linear warm-up steps, then constant"})
     grad_clip: float = field(default=0.0, metadata={"help": "global grad-norm clip (0: off)"})
+
+    def validate(self) -> None:
+        super().validate()
+        for name in ("hidden", "depth"):
+            if getattr(self, name) < 1:
+                raise UsageError(f"--{name} {getattr(self, name)}: must be >= 1.")
 
 
 BASE_PRESETS = {

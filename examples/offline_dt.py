@@ -26,7 +26,7 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 from dataclasses import dataclass, field  # noqa: E402
 
 from torchrl_lamo._utils.runtime import cuda_present  # noqa: E402
-from torchrl_lamo.trainer.config import BaseConfig, cli, parse_config  # noqa: E402
+from torchrl_lamo.trainer.config import BaseConfig, UsageError, cli, parse_config  # noqa: E402
 
 
 @dataclass
@@ -40,6 +40,29 @@ class Config(BaseConfig):
     # optimisation (TorchRL DT example: Adam)
     weight_decay: float = field(default=5e-4, metadata={"help": "Adam weight decay"})
     warmup_steps: int = field(default=10_000, metadata={"help": "linear warm-up steps, then constant"})
+
+    def validate(self) -> None:
+        super().validate()
+        for name in ("n_embd", "n_layer", "n_head", "n_inner"):
+            if getattr(self, name) < 1:
+                raise UsageError(f"--{name.replace('_', '-')} {getattr(self, name)}: must be >= 1.")
+        if self.n_embd % self.n_head:
+            raise UsageError(f"--n-embd {self.n_embd} does not split into --n-head {self.n_head} heads; use a "
+                             "multiple of the head count.")
+        if not 0 <= self.dropout < 1:
+            raise UsageError(f"--dropout {self.dropout}: must be in [0, 1).")
+        if 3 * self.context_len > DT_POSITIONS:
+            raise UsageError(f"--context-len {self.context_len}: 3 x K = {3 * self.context_len} tokens, but TorchRL's DT "
+                             f"has a learned table of {DT_POSITIONS} positions; use --context-len "
+                             f"{DT_POSITIONS // 3} or less.")
+
+    def train_memory(self, task):
+        # activations kept for backward: at least ~12 x width values per token and block, 2 bytes each
+        per_token = self.n_embd * (12 * self.n_layer + 8) * 2
+        return [("batch_size", self.batch_size, self.segment_bytes(task) + 3 * self.context_len * per_token)]
+
+
+DT_POSITIONS = 1024  # the GPT-2 n_positions of the model built in main()
 
 
 PRESETS = {

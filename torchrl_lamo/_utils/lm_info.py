@@ -125,7 +125,7 @@ def _hub_config(repo: str) -> Path:
     try:
         return Path(hf_hub_download(repo, "config.json"))
     except Exception as err:  # noqa: BLE001 - not found, gated, no network: all one answer
-        first = (str(err).strip().splitlines() or [type(err).__name__])[0][:160]
+        first = (str(err).strip().splitlines() or [""])[0].split(". ")[0][:120]
         raise BackboneNotFound(f"{repo!r} is not a built-in name, local folder or .gguf file, and the hub "
                                f"did not give its config ({type(err).__name__}: {first})") from None
     finally:

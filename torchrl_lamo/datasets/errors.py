@@ -19,6 +19,8 @@ import os
 from pathlib import Path
 from typing import Any, Sequence
 
+from .._utils.errors import UserError
+
 __all__ = [
     "DatasetNotFoundError",
     "UnknownDatasetError",
@@ -30,7 +32,7 @@ __all__ = [
 ]
 
 
-class DatasetNotFoundError(FileNotFoundError):
+class DatasetNotFoundError(FileNotFoundError, UserError):
     """A dataset name that cannot be resolved; :attr:`searched` lists what was tried."""
 
     def __init__(self, message: str, searched: Sequence[str] = ()):
@@ -45,7 +47,7 @@ class UnknownDatasetError(DatasetNotFoundError, ValueError):
     """A name that is neither a known dataset, a Minari id nor an existing path."""
 
 
-class DatasetCorruptError(RuntimeError, ValueError):
+class DatasetCorruptError(RuntimeError, ValueError, UserError):
     """A dataset, cache, policy or checkpoint file that exists but cannot be read."""
 
 

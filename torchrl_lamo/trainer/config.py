@@ -18,17 +18,21 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import difflib
 import importlib.util
 import json
 import math
 import os
+import re
 import sys
+import types
+import typing
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, Union
 
-from .._utils.errors import UsageError
+from .._utils.errors import UsageError, UserError, TrainingDiverged
 
 __all__ = ["UsageError", "BaseConfig", "paper_backbone", "paper_task_row", "parse_config", "cli", "config_to_yaml", "load_config_file", "TrainingInterrupted",
            "SESSION_FIELDS", "PRINT_CONFIG"]
@@ -113,7 +117,20 @@ class BaseConfig:
 
     # ------------------------------------------------------------------ checks
     def validate(self) -> None:
-        """Every range and combination, before any work; raises :class:`UsageError` naming the flag."""
+        """Every type, range and combination, before any work; raises :class:`UsageError` naming the
+        flag. Every ``float`` field (of any subclass too) must be finite."""
+        hints = _field_types(type(self))
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            try:
+                value = _coerce(value, hints[f.name])
+            except ValueError as err:
+                raise UsageError(f"{_flag(f.name)} {_show(value)}: {err}.") from None
+            if isinstance(value, float) and not math.isfinite(value):
+                raise UsageError(f"{_flag(f.name)} {value}: must be a finite number.")
+            setattr(self, f.name, value)
+        for name in ("seed", "data_seed"):
+            _check(0 <= getattr(self, name) <= MAX_SEED, name, getattr(self, name), f"must be in [0, {MAX_SEED}]")
         positive = ("steps", "batch_size", "context_len", "eval_every", "eval_episodes", "eval_max_steps",
                     "log_every")
         for name in positive:
@@ -128,6 +145,8 @@ class BaseConfig:
         _check(math.isfinite(self.lr) and self.lr > 0, "lr", self.lr, "must be > 0, e.g. 1e-4")
         _check(self.eval_workers >= 0, "eval_workers", self.eval_workers, "must be >= 0")
         _check(self.weight_decay >= 0, "weight_decay", self.weight_decay, "must be >= 0")
+        if hasattr(self, "adam_eps"):
+            _check(self.adam_eps > 0, "adam_eps", self.adam_eps, "must be > 0, e.g. 1e-8")
         _check(self.warmup_steps >= 0, "warmup_steps", self.warmup_steps, "must be >= 0")
         _check(self.grad_clip >= 0, "grad_clip", self.grad_clip, "must be >= 0 (0: no clipping)")
         if not str(self.targets).strip():
@@ -161,9 +180,192 @@ class BaseConfig:
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
+    # ------------------------------------------------------------------ resources
+    def segment_bytes(self, task) -> float:
+        """Bytes one training segment needs at least (the sampled tensors; a model's activations are
+        added by the scripts that know their model). A lower bound: a refusal is never a guess."""
+        obs, act = _obs_act_bytes(task)
+        return 3 * self.context_len * (obs + act + 16)  # sampled, normalised, moved to the device
+
+    def train_memory(self, task) -> list[tuple[str, int, float]]:
+        """``(field, value, bytes per unit)`` of what one training step holds at once."""
+        return [("batch_size", self.batch_size, self.segment_bytes(task))]
+
+    def check_resources(self) -> None:
+        """One training batch and one evaluation round must fit in the memory that is free now
+        (RAM, or the GPU's for the training batch of a CUDA run): refused up front, naming the flag
+        and a value that fits, instead of an allocator error minutes in. Estimates are lower bounds."""
+        from ..envs.tasks import get_task, parse_targets
+
+        task = get_task(self.env)
+        world = max(1, _env_int("WORLD_SIZE", 1))
+        local = max(1, min(world, _env_int("LOCAL_WORLD_SIZE", world)))
+        on_gpu = self.device.startswith("cuda") or (self.device == "auto" and _cuda_present())
+        for name, value, per_unit in self.train_memory(task):
+            # each process holds its share; on a CPU every process of this machine shares the RAM
+            share = math.ceil(value / world) * (1 if on_gpu else local)
+            _fits(name, value, share * per_unit, per_unit * share / value, "GPU" if on_gpu else "RAM",
+                  lambda: _free_gpu(self.device) if on_gpu else _free_ram(), "one training step")
+        n_targets = len(parse_targets(self.targets, task))
+        obs, act = _obs_act_bytes(task)
+        # per episode: the env instance (>= 1 MiB for MuJoCo / ALE) and its rollout (obs, next obs, action)
+        per_episode = n_targets * (_ENV_BYTES + self.eval_max_steps * (2 * obs + 2 * act + 16))
+        share = math.ceil(self.eval_episodes * local / world)
+        _fits("eval_episodes", self.eval_episodes, share * per_episode, per_episode * share / self.eval_episodes,
+              "RAM", _free_ram, f"one evaluation round ({n_targets} targets x {self.eval_episodes} episodes of up to "
+              f"{self.eval_max_steps} steps)")
+
+
+MAX_SEED = 2**32 - 1
+_ENV_BYTES = 1 << 20
+_GIB = 1 << 30
+
+
+def _obs_act_bytes(task) -> tuple[int, int]:
+    """Bytes of one observation and one action as the trainers hold them (float32; Atari: stacked
+    uint8 frames); unknown tasks count 4 bytes each (a lower bound)."""
+    if task.is_atari:
+        return 4 * 84 * 84, 4 * 18
+    dims = {"Hopper-v5": (11, 3), "HalfCheetah-v5": (17, 6), "Walker2d-v5": (17, 6)}.get(task.env_id, (1, 1))
+    return 4 * dims[0], 4 * dims[1]
+
+
+def _env_int(name: str, default: int) -> int:
+    try:
+        return int(os.environ.get(name, default))
+    except ValueError:
+        return default
+
+
+def _cuda_present() -> bool:
+    from .._utils.runtime import cuda_present
+
+    return cuda_present()
+
+
+def _fits(name: str, value: int, need: float, per_unit: float, where: str, free: Callable[[], int | None],
+          what: str) -> None:
+    if need < _GIB:  # anything fits: ask the system nothing
+        return
+    avail = free()
+    if avail is None or need <= avail:
+        return
+    fit = int(0.8 * avail // per_unit) if per_unit > 0 else 0
+    advice = f"use {_flag(name)} {fit} or less" if fit >= 1 else "not even a value of 1 fits; free memory first"
+    raise UsageError(f"{_flag(name)} {value}: {what} needs at least {need / _GIB:.1f} GiB of {where} and "
+                     f"{avail / _GIB:.1f} GiB are free; {advice}.")
+
+
+def _free_ram() -> int | None:
+    """Bytes of RAM this process may still take: MemAvailable, capped by a cgroup (v2) limit."""
+    avail = None
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    avail = int(line.split()[1]) * 1024
+                    break
+    except (OSError, ValueError, IndexError):
+        pass
+    if avail is None:
+        try:
+            avail = os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+        except (ValueError, OSError, AttributeError):
+            return None
+    try:
+        limit = Path("/sys/fs/cgroup/memory.max").read_text().strip()
+        if limit != "max":
+            used = int(Path("/sys/fs/cgroup/memory.current").read_text())
+            avail = min(avail, max(0, int(limit) - used))
+    except (OSError, ValueError):
+        pass
+    return avail
+
+
+def _free_gpu(device: str) -> int | None:
+    """Free bytes of this process's GPU (``cuda:N``, else the torchrun local rank's); ``None`` when
+    it cannot be asked (the check is then skipped, never guessed)."""
+    try:
+        import torch
+
+        if not torch.cuda.is_available():
+            return None
+        index = int(device.split(":", 1)[1]) if ":" in device else _env_int("LOCAL_RANK", 0)
+        return int(torch.cuda.mem_get_info(index)[0])
+    except Exception:  # noqa: BLE001 - no driver, bad index: resolve_device reports it later
+        return None
+
 
 def _flag(name: str) -> str:
     return "--" + name.replace("_", "-")
+
+
+def _show(value) -> str:
+    return repr(value) if isinstance(value, (str, list, dict)) or value is None else str(value)
+
+
+def _field_types(config_cls) -> dict[str, Any]:
+    """Field name -> resolved type hint (the dataclasses use ``from __future__ import annotations``)."""
+    return typing.get_type_hints(config_cls)
+
+
+def _coerce(value, hint):
+    """``value`` as the type ``hint`` (str, int, float, bool, Optional[...], Literal[...]) requires;
+    raises ``ValueError`` with the rule. Numbers written as strings are read (YAML 1.1 reads ``1e-4``
+    as a string), bools are only bools, ``null`` only for optional fields."""
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin in (Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        inner = [a for a in args if a is not type(None)]
+        if len(inner) == 1:
+            return _coerce(value, inner[0])
+        return value
+    if value is None:
+        raise ValueError("must be set (null is allowed only for optional fields)")
+    if origin is Literal:
+        if value not in args:
+            raise ValueError(f"choose one of {', '.join(map(str, args))}")
+        return value
+    if hint is bool:
+        if not isinstance(value, bool):
+            raise ValueError("must be true or false")
+        return value
+    if hint is int:
+        if isinstance(value, str) and re.fullmatch(r"\s*[+-]?\d[\d_]*\s*", value):
+            return int(value)
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ValueError("must be an integer")
+        return value
+    if hint is float:
+        if isinstance(value, str):
+            try:
+                return float(value)
+            except ValueError:
+                raise ValueError("must be a number") from None
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ValueError("must be a number")
+        return float(value)
+    if hint is str:
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            return str(value)
+        if not isinstance(value, str):
+            raise ValueError("must be a string")
+        return value
+    return value
+
+
+def _checked_values(values: dict[str, Any], config_cls, where: str) -> dict[str, Any]:
+    """``values`` (read from a file) as their fields' types, or one :class:`UsageError` naming the
+    field, its flag and ``where`` they came from."""
+    hints = _field_types(config_cls)
+    out = {}
+    for k, v in values.items():
+        try:
+            out[k] = _coerce(v, hints[k]) if k in hints else v
+        except ValueError as err:
+            raise UsageError(f"{where}: {k}: {_show(v)} {err} (the {_flag(k)} flag).") from None
+    return out
 
 
 def _check(ok: bool, name: str, value, rule: str) -> None:
@@ -210,18 +412,21 @@ def load_config_file(path: str | os.PathLike, config_cls) -> dict[str, Any]:
 
     path = Path(path)
     try:
-        values = yaml.safe_load(path.read_text())
+        values = yaml.safe_load(path.read_text(encoding="utf-8"))
     except OSError as err:
         raise UsageError(f"--config {path}: cannot read it ({err.strerror}).") from None
+    except UnicodeDecodeError as err:
+        raise UsageError(f"--config {path}: not a text file (byte {err.start} is not UTF-8); give a YAML "
+                         "or JSON config such as a run's config.yaml.") from None
     except yaml.YAMLError as err:
         raise UsageError(f"--config {path}: not valid YAML ({str(err).splitlines()[0]}).") from None
     if not isinstance(values, dict):
         raise UsageError(f"--config {path}: expected a mapping of field: value.")
     fields = {f.name for f in dataclasses.fields(config_cls)}
-    unknown = sorted(set(values) - fields)
+    unknown = sorted(set(map(str, values)) - fields)
     if unknown:
         raise UsageError(f"--config {path}: unknown fields {', '.join(unknown)} for this script.")
-    return {k: v for k, v in values.items() if k not in _NOT_SAVED}
+    return _checked_values({k: v for k, v in values.items() if k not in _NOT_SAVED}, config_cls, f"--config {path}")
 
 
 def _saved_config(run_dir: str) -> dict[str, Any]:
@@ -261,7 +466,9 @@ def parse_config(config_cls, presets: dict[str, dict], argv=None, *, description
     from transformers import HfArgumentParser
 
     argv = list(sys.argv[1:] if argv is None else argv)
-    pre = argparse.ArgumentParser(add_help=False)
+    # Never abbreviations: "--rat 0.5" must not quietly mean --ratio (nor, on a resume, slip past
+    # the guard below); every parse error is one line.
+    pre = _OneLineParser(add_help=False, allow_abbrev=False)
     pre.add_argument("--preset", default=None)
     pre.add_argument("--config", default=None)
     pre.add_argument("--resume", default=None)
@@ -274,7 +481,7 @@ def parse_config(config_cls, presets: dict[str, dict], argv=None, *, description
     if known.preset is not None and known.preset not in presets:
         raise UsageError(f"--preset {known.preset}: choose one of {', '.join(sorted(presets))}.")
 
-    parser = HfArgumentParser(config_cls, description=description)
+    parser = _hf_parser(HfArgumentParser)(config_cls, description=description, allow_abbrev=False)
     # Not a field: an action of this invocation, never saved, allowed with --resume.
     parser.add_argument(PRINT_CONFIG, action="store_true", dest=_PRINT_DEST,
                         help="print the resolved config (defaults < preset < --config < flags, or the run's "
@@ -285,7 +492,8 @@ def parse_config(config_cls, presets: dict[str, dict], argv=None, *, description
         saved = _saved_config(known.resume)
         # --fsdp is how this invocation lays the model out over its processes (checkpoints hold
         # whole tensors either way), so a resume takes it from its own command line only.
-        values.update({k: v for k, v in saved.items() if k in fields and k not in _NOT_SAVED and k != "fsdp"})
+        values.update(_checked_values({k: v for k, v in saved.items() if k in fields and k not in _NOT_SAVED
+                                       and k != "fsdp"}, config_cls, f"--resume {known.resume} (its saved config)"))
     else:
         preset = known.preset or (default_preset() if callable(default_preset) else default_preset)
         if preset is not None:
@@ -303,15 +511,21 @@ def parse_config(config_cls, presets: dict[str, dict], argv=None, *, description
             values.update(load_config_file(known.config, config_cls))
     parser.set_defaults(**values)
     ns = parser.parse_args(argv)
-    explicit = _explicit_fields(parser, argv)
     if known.resume:
-        bad = sorted(explicit - set(SESSION_FIELDS) - {"resume", _PRINT_DEST})
+        # The guard compares what this command line makes of the config with what the run holds,
+        # field by field (whatever spelling set it: --x v, --x=v, --no-x), so only session options
+        # can differ between the steps before and after the resume.
+        held = parser.parse_args(["--resume", known.resume])
+        bad = [k for k in sorted(fields) if k not in SESSION_FIELDS and k != "resume"
+               and not _same(getattr(ns, k), getattr(held, k))]
         if bad:
+            shown = ", ".join(f"{_flag(k)} {_show(getattr(ns, k))} (the run's: {_show(getattr(held, k))})" for k in bad)
             raise UsageError(
-                f"--resume {known.resume} continues that run with its own saved config; drop "
-                f"{', '.join(_flag(b) for b in bad)} (only {', '.join(_flag(k) for k in SESSION_FIELDS)} may change).")
+                f"--resume {known.resume} continues that run with its own saved config; drop {shown} "
+                f"(only {', '.join(_flag(k) for k in SESSION_FIELDS)} may change).")
     cfg = config_cls(**{k: getattr(ns, k) for k in fields})
     cfg.validate()
+    cfg.check_resources()
     if getattr(ns, _PRINT_DEST):
         print(json.dumps(cfg.to_dict(), default=str), flush=True)
         raise SystemExit(0)
@@ -328,32 +542,70 @@ def _takes_two(fn) -> bool:
     return sum(p.kind in (p.POSITIONAL_ONLY, p.POSITIONAL_OR_KEYWORD) for p in params) >= 2
 
 
-def _explicit_fields(parser: argparse.ArgumentParser, argv: list[str]) -> set[str]:
-    """Fields whose flag appears in ``argv`` (``--x``, ``--x=v``, ``--no-x``)."""
-    out = set()
-    for tok in argv:
-        if tok.startswith("--"):
-            action = parser._option_string_actions.get(tok.split("=", 1)[0])
-            if action is not None and action.dest != "help":
-                out.add(action.dest)
-    return out
+def _same(a, b) -> bool:
+    if isinstance(a, float) and isinstance(b, float) and math.isnan(a) and math.isnan(b):
+        return True
+    return type(a) is type(b) and a == b or (isinstance(a, (int, float)) and isinstance(b, (int, float))
+                                              and not isinstance(a, bool) and not isinstance(b, bool) and a == b)
+
+
+def _one_line_error(parser: argparse.ArgumentParser, message: str):
+    """argparse's error as one ``error: ...`` line (exit 2), no usage block; an unknown flag that
+    starts a known one (an abbreviation) or resembles one says which."""
+    hints = []
+    m = re.match(r"unrecognized arguments: (.*)", message)
+    if m:
+        known = sorted(o for o in parser._option_string_actions if o.startswith("--") and "_" not in o)
+        for tok in m.group(1).split():
+            flag = tok.split("=", 1)[0]
+            if not flag.startswith("--"):
+                continue
+            near = [o for o in known if o.startswith(flag)] or difflib.get_close_matches(flag, known, n=1, cutoff=0.75)
+            if near:
+                hints.append(f"{flag} is not a flag (never abbreviated): did you mean {' or '.join(near[:3])}?")
+    message = message.rstrip(".")
+    print(f"error: {message}; {' '.join(hints)}" if hints else f"error: {message} (see --help).", file=sys.stderr)
+    sys.exit(2)
+
+
+class _OneLineParser(argparse.ArgumentParser):
+    def error(self, message):  # noqa: D102 - argparse's hook
+        _one_line_error(self, message)
+
+
+def _hf_parser(base):
+    """``HfArgumentParser`` whose errors are one line (a subclass made on first use: transformers is
+    imported lazily)."""
+    class _Parser(base):
+        def error(self, message):  # noqa: D102 - argparse's hook
+            _one_line_error(self, message)
+
+    return _Parser
 
 
 # ---------------------------------------------------------------------- entry point
 def cli(main: Callable[[list[str] | None], Any], argv=None) -> None:
     """Run an example's ``main`` as a command: usage errors as one line and exit 2,
+    a diverged run (:class:`~torchrl_lamo._utils.errors.TrainingDiverged`) one line and exit 3,
     an interrupted run exits 130 (SIGINT) / 143 (SIGTERM) after printing how to resume."""
     argv = list(sys.argv[1:] if argv is None else argv)
     debug = "--debug" in argv
     try:
         main(argv)
     except TrainingInterrupted as err:
-        print(str(err), file=sys.stderr)
+        if str(err):  # empty on ranks > 0 of a torchrun run: rank 0 says where the run stopped
+            print(str(err), file=sys.stderr)
         sys.exit(err.exit_code)
     except KeyboardInterrupt:
         print("interrupted; a run that had saved a checkpoint continues with --resume <its --out>.",
               file=sys.stderr)
         sys.exit(130)
+    except TrainingDiverged as err:  # a result of the run, recorded in its results.json: exit 3
+        if debug:
+            raise
+        if str(err):  # empty on ranks > 0 of a torchrun run
+            print(f"error: {err}", file=sys.stderr)
+        sys.exit(err.exit_code)
     except UsageError as err:
         if debug:
             raise
@@ -367,6 +619,4 @@ def cli(main: Callable[[list[str] | None], Any], argv=None) -> None:
 
 
 def _is_user_error(err: Exception) -> bool:
-    names = {c.__name__ for c in type(err).__mro__}
-    return bool(names & {"DatasetNotFoundError", "DatasetCorruptError", "UsageError", "PolicyNotFoundError",
-                         "CorruptFileError"})
+    return isinstance(err, UserError)

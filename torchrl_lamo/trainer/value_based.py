@@ -38,6 +38,8 @@ class ValueBasedConfig(BaseConfig):
             raise UsageError("--tau and --discount must be in (0, 1].")
         if self.actor_lr <= 0 or self.hidden < 1 or self.depth < 1:
             raise UsageError("--actor-lr must be > 0, --hidden and --depth >= 1.")
+        if self.loss_function not in ("l2", "l1", "smooth_l1"):
+            raise UsageError(f"--loss-function {self.loss_function}: choose l2, l1 or smooth_l1.")
 
 
 def mlp(d_in: int, d_out: int, hidden: int, depth: int):
