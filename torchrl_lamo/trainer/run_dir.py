@@ -328,7 +328,13 @@ class RunDir:
         fsync'ed state write) in which ``kill -9`` made the pair inconsistent and the whole run
         unresumable; now a save cut anywhere leaves the previous (or the new) pair readable."""
         atomic_safetensors(weights, self.path / WEIGHTS_NEXT, {**metadata, "step": str(state["step"])})
-        atomic_torch_save(state, self.path / STATE)
+        try:
+            atomic_torch_save(state, self.path / STATE)
+        except OSError:
+            # The previous pair stays the checkpoint; these weights would only hold the space a
+            # full disk lacks.
+            (self.path / WEIGHTS_NEXT).unlink(missing_ok=True)
+            raise
         self._promote_weights()
 
     def _promote_weights(self) -> None:
