@@ -18,9 +18,13 @@ the steps since the last checkpoint (``checkpoint_every``).
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import errno
 import json
+import math
 import signal
+import sys
 import time
 from collections.abc import Callable, Iterator, Mapping
 from typing import Any
@@ -28,12 +32,13 @@ from typing import Any
 import torch
 
 from .._utils.distributed import DistInfo
+from .._utils.errors import SaveError, TrainingDiverged
 from .._utils.rng import rng_state, set_rng_state
 from ..modules.sharding import full_tensors, like_parameters, shard_optimizer_state_like_parameters
 from .._utils.loggers import trim_csv_scalars
 from .config import TrainingInterrupted
 from .run_dir import CURVE, RunDir
-from .scoring import paper_score, plot_curve
+from .scoring import loss_explosion, paper_score, plot_curve
 
 __all__ = ["OfflineTrainer", "TrainState", "GeneratorState"]
 
@@ -135,6 +140,10 @@ class OfflineTrainer:
         self._updated = False
         self._t_step = 0.0
         self._session_steps = 0
+        self._unchecked: list = []  # (step, loss sum, grad norm, loss terms) not yet read (_check_finite)
+        self._divergence: dict | None = None
+        self._checkpoint_step: int | None = None  # of the last checkpoint on disk
+        self._explosion_warned = False
         self._segment_start = 0  # the step this invocation started from (a resume's checkpoint step)
         self._bar = None
         self.last_score: float | None = None
@@ -185,6 +194,8 @@ class OfflineTrainer:
                 if not self._updated:
                     raise RuntimeError("call trainer.update(losses) once in every step of the loop.")
                 self._phase = "between"
+                if self._divergence is not None:  # found by update(): nothing more is trained or saved
+                    self._fail_diverged()
                 self._raise_if_signalled()
                 if not self._is_eval_step(st.step) and st.step % self.checkpoint_every == 0:
                     self._save()
@@ -196,14 +207,20 @@ class OfflineTrainer:
     def update(self, losses: Mapping[str, torch.Tensor]) -> torch.Tensor:
         """One optimiser step on the sum of the ``loss_*`` entries; logs every ``log_every`` steps."""
         st = self.state
-        total = sum(v for k, v in losses.items() if k.startswith("loss_"))
+        terms = {k: v for k, v in losses.items() if k.startswith("loss_")}
+        total = sum(terms.values())
         self.optimizer.zero_grad(set_to_none=True)
         total.backward()
-        grad_norm = None
         if self.grad_clip:
             grad_norm = torch.nn.utils.clip_grad_norm_(self._params, self.grad_clip)
-            if hasattr(grad_norm, "full_tensor"):  # FSDP: a DTensor, the same on every rank
-                grad_norm = grad_norm.full_tensor()
+        else:  # not clipped, but an inf gradient must still stop the run (see _check_finite)
+            grad_norm = torch.nn.utils.get_total_norm([p.grad for p in self._params if p.grad is not None])
+        if hasattr(grad_norm, "full_tensor"):  # FSDP: a DTensor, the same on every rank
+            grad_norm = grad_norm.full_tensor()
+        # Kept on the device, not read: checked (one read for many steps) at the next logged
+        # step or save, so a divergence costs no synchronisation per step.
+        self._unchecked.append((st.step + 1, total.detach(), grad_norm.detach(),
+                                {k: v.detach() for k, v in terms.items()}))
         self.optimizer.step()
         self.scheduler.step()
         st.step += 1
@@ -215,12 +232,15 @@ class OfflineTrainer:
         self._session_steps += 1
         self._updated = True
         if st.step % self.log_every == 0 or st.step == self.total_steps:
+            if self._check_finite():  # no row of a diverged step; steps() stops the run next
+                self._bar.update(1)
+                return total
             row = {"step": st.step, "lr": self.scheduler.get_last_lr()[0]}
             # The global batch's losses: each rank's (its share's) mean, averaged over the ranks.
             row.update(self.dist.mean_floats({k: float(v.detach()) for k, v in losses.items()}))
-            if grad_norm is not None:
-                row["grad_norm"] = float(grad_norm)
+            row["grad_norm"] = float(grad_norm)
             st.train_log.append(row)
+            self._warn_if_exploded(row)
             self._log_scalars({k: v for k, v in row.items() if k != "step"}, st.step, prefix="train/")
             self._bar.set_postfix(loss=f"{row.get('loss_action', float(total.detach())):.4f}",
                                   score="-" if self.last_score is None else f"{self.last_score:.1f}")
@@ -235,6 +255,11 @@ class OfflineTrainer:
         return {
             **self.header(),
             "finished": finished,
+            # finished | stopped (interrupted, --stop-after, or still running) | diverged (exit 3)
+            "status": "diverged" if self._divergence else "finished" if finished else "stopped",
+            "divergence": self._divergence,
+            "loss_explosion": loss_explosion(st.train_log),
+            "warnings": self._warnings(),
             "evals": st.evals,
             "score": ps["score"],
             "score_detail": ps,
@@ -259,8 +284,9 @@ class OfflineTrainer:
         finished = self.state.step >= self.total_steps
         res = self.results(finished=finished)
         if finished and self.dist.is_main:
-            self.run.write_results(res)
-            plot_curve(res, self.run.path / CURVE)
+            with self._writing():
+                self.run.write_results(res)
+                plot_curve(res, self.run.path / CURVE)
         if self.logger is not None:
             self.logger.close() if hasattr(self.logger, "close") else None
         return res
@@ -281,6 +307,12 @@ class OfflineTrainer:
         rows = self.evaluate_fn(st.step // self.eval_every)
         extra = self.extra_evaluate() if self.extra_evaluate is not None else None
         self._phase = "between"
+        bad = next((r for r in rows if not all(math.isfinite(r[k]) for k in ("mean_return", "normalized_score"))),
+                   None)
+        if bad is not None:  # finite weights (checked by the save above) whose policy is not
+            self._divergence = {"step": st.step, "what": f"non-finite evaluation return (target "
+                                f"{bad['target_return']:g})", "value": str(bad["mean_return"])}
+            self._fail_diverged()
         dt = time.perf_counter() - t0
         st.eval_time_s += dt
         if self.first_eval_s is None:
@@ -289,13 +321,17 @@ class OfflineTrainer:
         if extra is not None:
             st.extra_evals.append({"step": st.step, **{k: float(v) for k, v in extra.items()}})
             self._log_scalars(extra, st.step, prefix="eval/")
+            for k, v in st.extra_evals[-1].items():
+                if not math.isfinite(v):  # a diagnostic, not the score: flagged, and the run goes on
+                    self._warn(f"{k} at step {st.step} is {v} (results.json: null, and in \"warnings\").")
         self.last_score = max(r["normalized_score"] for r in rows)
         for r in rows:
             self._log_scalars({f"target_{r['target_return']:g}": r["normalized_score"]}, st.step, prefix="eval/")
         self._bar.set_postfix(score=f"{self.last_score:.1f}")
         self._save()
         if self.dist.is_main:
-            plot_curve(self.results(False), self.run.path / CURVE)
+            with self._writing():
+                plot_curve(self.results(False), self.run.path / CURVE)
 
     # ------------------------------------------------------------------ checkpoints
     def _default_trainable_state(self) -> dict:
@@ -313,11 +349,21 @@ class OfflineTrainer:
     def _write_checkpoint(self) -> None:
         st = self.state
         # Every rank's own streams (its segment sampler, language stream, dropout RNG) go to rank 0.
+        if self._check_finite():  # the steps since the last check: never save a diverged model
+            self._fail_diverged()
         streams = self.dist.all_gather_object(
             {"stateful": {k: v.state_dict() for k, v in self.stateful.items()}, "rng": rng_state()})
         # Whole tensors (FSDP shards are gathered, a collective on every rank): a sharded run's
         # checkpoint is the same file as a replicated one's, and resumes either way.
         weights, optimizer_state = full_tensors((self._trainable_state(), self.optimizer.state_dict()))
+        # A finite loss and gradient can still leave non-finite weights (an infinite weight decay
+        # or step size): checked here, once per save, on every rank (replicas agree; FSDP's are whole).
+        bad = _first_non_finite({"weights": weights, "optimizer": optimizer_state})
+        if self.dist.max_int(1 if bad else 0):
+            where, value = bad or ("another process's copy", "nan")
+            self._divergence = {"step": st.step, "what": f"non-finite weights after the optimiser step ({where})",
+                                "value": value}
+            self._fail_diverged()
         if not self.dist.is_main:
             return
         state = {
@@ -335,9 +381,11 @@ class OfflineTrainer:
                 state["logger_json"] = json.dumps(self.logger.state_dict(), default=str)
             except Exception:  # noqa: BLE001 - a logger without a JSON-able state resumes fresh
                 pass
-        self.run.save_checkpoint(weights, state, {"format": "torchrl_lamo trainable weights",
-                                                                   "name": self.name})
-        self.run.write_results(self.results(finished=False))
+        with self._writing():
+            self.run.save_checkpoint(weights, state, {"format": "torchrl_lamo trainable weights",
+                                                      "name": self.name})
+            self._checkpoint_step = st.step
+            self.run.write_results(self.results(finished=False))
 
     def _load(self) -> None:
         # Rank 0 reads the files (the other ranks may not even see the folder), then shares them.
@@ -360,6 +408,8 @@ class OfflineTrainer:
                 v.load_state_dict(streams["stateful"][k])
             set_rng_state(streams["rng"])
         self.state = TrainState(**json.loads(saved["train_state_json"]))
+        self._checkpoint_step = self.state.step
+        self._explosion_warned = loss_explosion(self.state.train_log) is not None
         self._segment_start = self.state.step
         if not self.state.world_segments and self.state.step > 0:
             # A checkpoint from before segments were kept records only its writer's world size.
@@ -384,8 +434,121 @@ class OfflineTrainer:
                 segments.append({"from_step": self._segment_start, "to_step": st.step, "world_size": world})
         return segments
 
+    # ------------------------------------------------------------------ divergence
+    def _check_finite(self) -> bool:
+        """Read the loss sums and gradient norms of the steps since the last check (one read for
+        all of them) and record the first non-finite one; ``True`` once the run diverged. Every
+        rank calls it at the same steps (logged steps, saves); ranks agree on the earliest step."""
+        if self._divergence is not None:
+            return True
+        pending, self._unchecked = self._unchecked, []
+        local = None
+        if pending:
+            dev = pending[0][1].device
+            vals = torch.stack([torch.stack([t.float().reshape(()).to(dev), g.float().reshape(()).to(dev)])
+                                for _, t, g, _ in pending])
+            finite = torch.isfinite(vals).all(dim=1).tolist()
+            local = next((i for i, ok in enumerate(finite) if not ok), None)
+        code = self.total_steps + 1 - pending[local][0] if local is not None else 0
+        agreed = self.dist.max_int(code)
+        if not agreed:
+            return False
+        step = self.total_steps + 1 - agreed
+        if local is not None and pending[local][0] == step:
+            _, total, gnorm, terms = pending[local]
+            values = {k: float(v) for k, v in terms.items()}
+            bad = [k for k, v in values.items() if not math.isfinite(v)]
+            if bad:
+                what, value = f"non-finite loss {', '.join(bad)}", values[bad[0]]
+            elif not math.isfinite(float(total)):
+                what, value = "non-finite loss (the sum of the loss_* terms)", float(total)
+            else:
+                what, value = "non-finite gradient norm", float(gnorm)
+            self._divergence = {"step": step, "what": what, "value": str(value)}
+        else:
+            self._divergence = {"step": step, "what": "non-finite loss or gradient on another process",
+                                "value": "nan"}
+        return True
+
+    def _fail_diverged(self) -> None:
+        """Record the divergence in ``results.json`` (nothing else is written) and stop the run."""
+        d, st = self._divergence, self.state
+        if self.dist.is_main:
+            with self._writing():
+                self.run.write_results(self.results(finished=False))
+        kept = (f"the last finite checkpoint (step {self._checkpoint_step}) is kept in {self.run_path}, nothing "
+                "was saved after it" if self._checkpoint_step is not None
+                else f"no checkpoint had been saved in {self.run_path} before it")
+        advice = "lower --lr" if self.grad_clip else "lower --lr or clip the gradients (--grad-clip)"
+        raise TrainingDiverged(
+            f"[{self.name}] training diverged at step {d['step']} ({d['what']}: {d['value']}); {kept} "
+            f"(results.json: \"status\": \"diverged\"); {advice}, then start again with --overwrite."
+            if self.dist.is_main else "")
+
+    def _warn_if_exploded(self, row: dict) -> None:
+        """One warning line the first time a logged loss explodes while finite (the rule:
+        :func:`~torchrl_lamo.trainer.scoring.loss_explosion`); it is kept in ``results.json``."""
+        if self._explosion_warned:
+            return
+        from .scoring import EXPLOSION_REFERENCE_ROWS
+
+        log = self.state.train_log
+        hit = loss_explosion([*log[:min(len(log) - 1, EXPLOSION_REFERENCE_ROWS)], row])
+        if hit is not None:
+            self._explosion_warned = True
+            self._warn(f"the loss exploded at step {hit['step']}: {hit['loss']:.3g}, {hit['ratio']:.3g} x the median "
+                       f"of the first logged steps ({hit['reference']:.3g}); the run goes on, but check --lr "
+                       "(results.json: \"loss_explosion\").")
+
+    def _warnings(self) -> list[str]:
+        st, out = self.state, []
+        hit = loss_explosion(st.train_log)
+        if hit is not None:
+            out.append(f"loss exploded at step {hit['step']} ({hit['ratio']:.3g} x the first logged steps' median)")
+        for row in st.extra_evals:
+            out += [f"{k} at step {row['step']} is not finite (written as null)" for k, v in row.items()
+                    if k != "step" and isinstance(v, float) and not math.isfinite(v)]
+        return out
+
+    def _warn(self, text: str) -> None:
+        if self.dist.is_main:
+            print(f"warning: [{self.name}] {text}", file=sys.stderr, flush=True)
+
+    # ------------------------------------------------------------------ writes
+    @contextlib.contextmanager
+    def _writing(self):
+        """An OS error while writing the run's files (disk full, read-only file system, ...) as
+        one line naming the file, what to do, and the checkpoint that is kept."""
+        try:
+            yield
+        except OSError as err:
+            raise SaveError(self._write_error_text(err)) from err
+
+    def _write_error_text(self, err: OSError) -> str:
+        folder = self.run_path
+        elsewhere = "or pick another --out"
+        reason, fix = {
+            errno.ENOSPC: ("no space left on device", f"free space {elsewhere}"),
+            errno.EDQUOT: ("disk quota exceeded", f"free space {elsewhere}"),
+            errno.EROFS: ("read-only file system", f"make it writable again {elsewhere}"),
+            errno.EACCES: ("permission denied", f"make {folder} writable {elsewhere}"),
+            errno.EPERM: ("operation not permitted", f"make {folder} writable {elsewhere}"),
+            errno.EFBIG: ("file too large for this process's file-size limit (ulimit -f)",
+                          f"raise the limit {elsewhere}"),
+        }.get(err.errno, (err.strerror or str(err), f"check the disk {elsewhere}"))
+        kept = (f"the previous checkpoint (step {self._checkpoint_step}) is kept (continue with --resume {folder} "
+                "once it can be written)" if self._checkpoint_step is not None
+                else "no checkpoint had been saved yet")
+        return f"cannot write {err.filename or folder}: {reason}; {fix}; {kept}."
+
     # ------------------------------------------------------------------ signals
     def _install_signal_handlers(self) -> dict:
+        from .._utils.parent_watch import signals_are_forwarded
+
+        # Under a launcher that forwards its signals (torchrun, a sweep), a signal sent to every
+        # process (a batch scheduler, ``kill`` of each pid) arrives twice: directly and forwarded.
+        self._forwarded = self.dist.enabled or signals_are_forwarded()
+        self._signal_t: float | None = None
         old = {}
         for sig in (signal.SIGINT, signal.SIGTERM):
             try:
@@ -432,6 +595,34 @@ class OfflineTrainer:
     def _log_scalars(self, values: dict, step: int, prefix: str) -> None:
         if self.logger is None:
             return
-        for k, v in values.items():
-            if v is not None:
-                self.logger.log_scalar(prefix + k, float(v), step=step)
+        with self._writing():
+            for k, v in values.items():
+                if v is not None:
+                    self.logger.log_scalar(prefix + k, float(v), step=step)
+
+
+def _first_non_finite(obj, where: str = "") -> tuple[str, str] | None:
+    """``(name, value)`` of the first floating tensor in ``obj`` (nested dicts / lists) holding a
+    NaN or an infinity, or ``None``: one read for all of them (the bad one is then looked up)."""
+    found: list[tuple[str, torch.Tensor]] = []
+
+    def walk(o, name):
+        if isinstance(o, torch.Tensor):
+            if o.is_floating_point() and o.numel():
+                found.append((name, o))
+        elif isinstance(o, dict):
+            for k, v in o.items():
+                walk(v, f"{name}.{k}" if name else str(k))
+        elif isinstance(o, (list, tuple)):
+            for i, v in enumerate(o):
+                walk(v, f"{name}[{i}]")
+
+    walk(obj, where)
+    if not found:
+        return None
+    dev = found[0][1].device
+    ok = torch.stack([torch.isfinite(t).all().to(dev) for _, t in found]).tolist()
+    for (name, t), good in zip(found, ok):
+        if not good:
+            return name, str(t[~torch.isfinite(t)].flatten()[0].item())
+    return None

@@ -9,7 +9,34 @@ import numpy as np
 
 from .._utils.io import atomic_path
 
-__all__ = ["paper_score", "plot_curve"]
+__all__ = ["paper_score", "plot_curve", "loss_explosion", "EXPLOSION_FACTOR", "EXPLOSION_REFERENCE_ROWS"]
+
+EXPLOSION_FACTOR = 1e3
+EXPLOSION_REFERENCE_ROWS = 5
+
+
+def _loss_magnitude(row: dict) -> float:
+    """The sum of ``|loss_*|`` of one ``train_log`` row (its finite terms)."""
+    return sum(abs(v) for k, v in row.items()
+               if k.startswith("loss_") and isinstance(v, (int, float)) and np.isfinite(v))
+
+
+def loss_explosion(train_log: list[dict], factor: float = EXPLOSION_FACTOR,
+                   reference_rows: int = EXPLOSION_REFERENCE_ROWS) -> dict[str, Any] | None:
+    """The first logged row whose loss exploded while finite, or ``None``.
+
+    The rule: row ``i``'s loss (the sum of ``|loss_*|``) exceeds ``factor`` (1e3) times the
+    median loss of the rows before it among the first ``reference_rows`` (5) logged rows. A loss
+    only ever falls that far in a healthy run; ``--lr 10`` on the smoke preset takes it from 0.06
+    to 3e6 in one step. Returns ``{step, loss, reference, ratio, rule}``."""
+    mags = [_loss_magnitude(r) for r in train_log]
+    refs = [float(np.median(mags[:i])) for i in range(1, min(len(mags), reference_rows + 1))]
+    for i in range(1, len(train_log)):
+        ref, loss = refs[min(i, reference_rows) - 1], mags[i]
+        if ref > 0 and loss > factor * ref:
+            return {"step": train_log[i]["step"], "loss": loss, "reference": ref, "ratio": loss / ref,
+                    "rule": f"sum of |loss_*| > {factor:g} x the median of the first {reference_rows} logged rows"}
+    return None
 
 
 def paper_score(evals: list[dict], total_steps: int, window: float = 0.2) -> dict[str, Any]:
