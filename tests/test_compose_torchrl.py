@@ -108,6 +108,11 @@ def test_stochastic_head_keeps_the_deterministic_weights():
         torch.testing.assert_close(out["loc"], det(td.clone())["action_pred"], rtol=0, atol=0)
     scale = out["scale"][td["mask"]]
     assert (scale >= torch.exp(torch.tensor(-5.0)) - 1e-6).all() and (scale <= torch.exp(torch.tensor(2.0))).all()
+    # A deterministic actor's weights start a stochastic one (a fresh log-std head only).
+    fresh = LaMoActor(LaMoConfig(obs_dim=11, act_dim=3, backbone="gpt2-tiny", pretrained=False, seed=3,
+                                 stochastic=True))
+    missing, unexpected = fresh.load_state_dict(det.state_dict(), strict=False)
+    assert not unexpected and missing and all(k.startswith("action_log_std.") for k in missing)
     with pytest.raises(ValueError, match="continuous"):
         config(stochastic=True, action_space="discrete")
 
