@@ -229,7 +229,7 @@ def test_torchrun_and_gpu_cells_command_and_resources(tmp_path):
     assert ray_resources(g, lamo) == {"CPU": 2.0, "GPU": 0.25}
     assert ray_resources(g, ddp) == {"CPU": 4.0, "GPU": 4.0}  # cpus default to nproc
     cmd = cell_command(g, ddp)
-    assert cmd[1:6] == ["-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "4"]
+    assert cmd[1:6] == ["-m", "torchrl_lamo.sweep._torchrun", "--standalone", "--nproc_per_node", "4"]
     assert cmd[6] == str(ROOT / "examples" / "offline_lamo.py") and cmd[-5:] == ["--batch-size", "16", "--threads", "1", "--no-progress"]
     assert cmd[cmd.index("--out") + 1] == str(tmp_path / "ddp" / "hopper-r1-s0")
     resume = cell_command(g, ddp, "checkpoint")

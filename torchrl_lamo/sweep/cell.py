@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import datetime as _dt
 import json
+import math
 import os
 import shlex
 import signal
@@ -23,11 +24,14 @@ import time
 from pathlib import Path
 from typing import Any
 
+from .._utils.parent_watch import FORWARDS_ENV
 from .grid import Cell, Grid
 
-__all__ = ["CellFailed", "attempt_records", "cell_command", "cell_state", "read_results", "run_attempt", "stop_live"]
+__all__ = ["CellFailed", "attempt_records", "cell_command", "cell_state", "divergence_note", "lock_holder",
+           "read_results", "run_attempt", "score_is_finite", "stop_live"]
 
 GRACE_S = 30.0  # after SIGTERM (a timeout), how long a run may take to checkpoint before SIGKILL
+DIVERGED_RC = 3  # a run whose loss or gradient went non-finite (trainer): failed, never retried
 PACKAGE_PARENT = str(Path(__file__).resolve().parents[2])  # the folder holding this torchrl_lamo
 # The run folder's files, as trainer/run_dir.py names them (tests/test_sweep.py checks they agree):
 # not imported from there, since that imports torch, seconds per trial for four names.
@@ -50,11 +54,58 @@ def read_results(run_dir: Path) -> dict | None:
     return res if isinstance(res, dict) else None
 
 
+def score_is_finite(res: dict | None) -> bool:
+    """False for a results.json whose score is NaN or infinite (an old diverged run called
+    finished); a missing score (no evaluation) is not a non-finite one."""
+    score = (res or {}).get("score")
+    return score is None or (isinstance(score, (int, float)) and not isinstance(score, bool) and math.isfinite(score))
+
+
+def divergence_note(res: dict | None) -> str | None:
+    """One line when ``res`` is a run that diverged (its results say so, or its score is not
+    finite), else None. Such a run is failed and never retried: it would diverge again."""
+    if res is None:
+        return None
+    if res.get("status") == "diverged":
+        div = res.get("divergence") if isinstance(res.get("divergence"), dict) else {}
+        where = f" at step {div['step']}" if "step" in div else ""
+        what = f" ({div.get('what') or div.get('reason') or div.get('message')})" if any(
+            div.get(k) for k in ("what", "reason", "message")) else ""
+        return f"diverged{where}{what}"
+    if res.get("finished") and not score_is_finite(res):
+        return f"finished with a non-finite score ({res.get('score')})"
+    return None
+
+
+def lock_holder(run_dir: Path) -> int | None:
+    """The pid of a live process holding ``run_dir``'s lock (``flock`` on ``.lock``), else None."""
+    import fcntl
+
+    path = Path(run_dir) / ".lock"
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return None
+    try:
+        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+    except OSError:
+        try:
+            return int(path.read_text().strip() or 0) or -1
+        except (OSError, ValueError):
+            return -1
+    finally:
+        os.close(fd)  # drops the probe's own lock, if it got one
+    return None
+
+
 def cell_state(run_dir: Path) -> str:
-    """``finished`` (its results.json says so), ``checkpoint`` (resumable), ``started`` (a folder
-    without a checkpoint: started again with --overwrite) or ``new``."""
+    """``finished`` (its results.json says so), ``diverged`` (failed for good: its loss went
+    non-finite, or an old run recorded a non-finite score), ``checkpoint`` (resumable),
+    ``started`` (a folder without a checkpoint: started again with --overwrite) or ``new``."""
     run_dir = Path(run_dir)
     res = read_results(run_dir)
+    if divergence_note(res) is not None:
+        return "diverged"
     if res is not None and res.get("finished"):
         return "finished"
     # --resume reads the run's config from its results.json, or from the config.yaml written at
@@ -70,13 +121,13 @@ def cell_command(grid: Grid, cell: Cell, state: str = "new") -> list[str]:
     """The attempt's argv: ``--resume`` from a checkpoint, else a fresh run with every flag.
 
     A method with ``nproc > 1`` runs under ``torchrun --standalone --nproc_per_node N`` (as
-    ``python -m torch.distributed.run``, so the sweep's interpreter runs it)."""
+    ``python -m torchrl_lamo.sweep._torchrun``, torchrun in the sweep's interpreter)."""
     m = grid.method(cell.method)
     run_dir = grid.run_dir(cell)
     script = str(grid.root / m.script)
     launcher = [sys.executable]
-    if m.resources.nproc > 1:
-        launcher += ["-m", "torch.distributed.run", "--standalone", "--nproc_per_node", str(m.resources.nproc)]
+    if m.resources.nproc > 1:  # torchrun, exiting 130 / 143 after a signal (sweep/_torchrun.py)
+        launcher += ["-m", "torchrl_lamo.sweep._torchrun", "--standalone", "--nproc_per_node", str(m.resources.nproc)]
     if state == "checkpoint":
         return [*launcher, script, "--resume", str(run_dir), *grid.session_args]
     cmd = [*launcher, script, "--preset", m.preset or grid.preset, "--env", cell.task, "--ratio", f"{cell.ratio:g}",
@@ -97,6 +148,7 @@ def trial_env(grid: Grid, cell: Cell) -> dict[str, str]:
     env.setdefault("TOKENIZERS_PARALLELISM", "false")
     env.setdefault("TQDM_DISABLE", "1")
     env["PYTHONUNBUFFERED"] = "1"
+    env[FORWARDS_ENV] = "1"  # a scheduler's signal may reach a run twice: directly and from the sweep
     env.update(grid.env)
     rest = [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p]
     env["PYTHONPATH"] = os.pathsep.join([PACKAGE_PARENT, *rest])
@@ -154,6 +206,9 @@ def run_attempt(grid: Grid, cell: Cell, *, sweep_id: str, engine: str,
                            "started_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")}
     if state == "finished":  # finished meanwhile (an engine retried a trial whose run had ended)
         return {**rec, "ok": True, "rc": None, "wall_s": 0.0, "command": None}
+    if state == "diverged":  # never again: it would diverge again
+        return {**rec, "ok": False, "rc": None, "wall_s": 0.0, "command": None, "final": True,
+                "detail": divergence_note(read_results(run_dir))}
     cmd = cell_command(grid, cell, state)
     rec["command"] = " ".join(shlex.quote(c) for c in cmd)
     run_dir.parent.mkdir(parents=True, exist_ok=True)
@@ -183,7 +238,9 @@ def run_attempt(grid: Grid, cell: Cell, *, sweep_id: str, engine: str,
                 _LIVE.discard(proc)
     rec["rc"], rec["wall_s"] = rc, time.perf_counter() - t0
     res = read_results(run_dir)
-    rec["ok"] = rc == 0 and res is not None and bool(res.get("finished"))
+    diverged = divergence_note(res)
+    rec["ok"] = rc == 0 and res is not None and bool(res.get("finished")) and diverged is None
+    holder = None if rec["ok"] else lock_holder(run_dir)
     if not rec["ok"]:
         try:
             tail = log.read_text()[-4000:].strip().splitlines()
@@ -192,6 +249,14 @@ def run_attempt(grid: Grid, cell: Cell, *, sweep_id: str, engine: str,
         rec["detail"] = next((ln for ln in reversed(tail) if ln.strip()), "")[-300:] if tail else ""
         if rc == 0:
             rec["detail"] = "exited 0 without a finished results.json"
+        if diverged is not None or rc == DIVERGED_RC:
+            rec["diverged"], rec["final"] = True, True  # a retry would diverge again
+            rec["detail"] = diverged or rec["detail"]
+        elif holder is not None:
+            # Another process (a run started by hand, another sweep) holds the folder: retrying
+            # cannot help, and the cell is not this sweep's to call failed.
+            rec["locked_by"], rec["final"] = holder, True
+            rec["detail"] = f"run folder in use by pid {holder}"
     with open(records, "a") as f:  # one short line per attempt: O_APPEND keeps lines whole
         f.write(json.dumps(rec) + "\n")
     return rec
@@ -199,26 +264,61 @@ def run_attempt(grid: Grid, cell: Cell, *, sweep_id: str, engine: str,
 
 def stop_live(sig: int = signal.SIGTERM) -> None:
     """``sig`` to every attempt this process is running: SIGTERM, each checkpoints and exits 143;
-    SIGKILL, each stops at once (losing the steps since its last checkpoint)."""
+    SIGKILL, each stops at once (losing the steps since its last checkpoint), workers included."""
     with _LIVE_LOCK:
         procs = list(_LIVE)
     for proc in procs:
         if proc.poll() is None:
-            try:
-                os.killpg(proc.pid, sig)
-            except ProcessLookupError:
-                pass
+            _signal_attempt(proc, sig)
+
+
+def _descendants(pid: int) -> list[int]:
+    """Every live process below ``pid`` (Linux ``/proc``; empty elsewhere)."""
+    children: dict[int, list[int]] = {}
+    try:
+        entries = os.listdir("/proc")
+    except OSError:
+        return []
+    for name in entries:
+        if not name.isdigit():
+            continue
+        try:
+            stat = Path(f"/proc/{name}/stat").read_text()
+        except OSError:
+            continue
+        ppid = int(stat.rsplit(")", 1)[1].split()[1])  # after "(comm)", which may hold spaces
+        children.setdefault(ppid, []).append(int(name))
+    out, todo = [], [pid]
+    while todo:
+        for child in children.get(todo.pop(), []):
+            out.append(child)
+            todo.append(child)
+    return out
+
+
+def _signal_attempt(proc: subprocess.Popen, sig: int) -> None:
+    """``sig`` to the attempt's process group (the script, or torchrun); SIGKILL also to every
+    process below it: torchrun starts its workers in sessions of their own, so its group holds
+    none of them, and a worker left running keeps training and keeps the run folder's lock.
+    (SIGTERM goes to the group alone: torchrun forwards it, once, to each worker.)"""
+    below = _descendants(proc.pid) if sig == signal.SIGKILL else []  # before their launcher dies
+    try:
+        os.killpg(proc.pid, sig)
+    except ProcessLookupError:
+        pass
+    for pid in below:
+        try:
+            os.kill(pid, sig)
+        except ProcessLookupError:
+            pass
 
 
 def _stop(proc: subprocess.Popen) -> None:
-    """SIGTERM to the attempt's process group (it checkpoints), SIGKILL after the grace period."""
+    """SIGTERM to the attempt (it checkpoints), SIGKILL to all of it after the grace period."""
     for sig, wait in ((signal.SIGTERM, GRACE_S), (signal.SIGKILL, 10.0)):
         if proc.poll() is not None:
             return
-        try:
-            os.killpg(proc.pid, sig)  # the group this attempt started (torchrun and its workers)
-        except ProcessLookupError:
-            return
+        _signal_attempt(proc, sig)
         try:
             proc.wait(timeout=wait)
         except subprocess.TimeoutExpired:

@@ -557,36 +557,71 @@ class OfflineTrainer:
                 pass
         return old
 
-    @staticmethod
-    def _restore_signal_handlers(old: dict) -> None:
+    def _is_copy(self, signum: int) -> bool:
+        """A second copy of the signal being handled, not a new request (see :meth:`_on_signal`)."""
+        from .._utils.parent_watch import REPEAT_WINDOW_S
+
+        t = getattr(self, "_signal_t", None)
+        return (getattr(self, "_forwarded", False) and signum == self._signal and t is not None
+                and time.monotonic() - t < REPEAT_WINDOW_S)
+
+    def _restore_signal_handlers(self, old: dict) -> None:
         for sig, handler in old.items():
+            if self._signal == sig and getattr(self, "_forwarded", False):
+                # The stop is under way; a copy of its signal may still be on its way and must not
+                # kill the process by the old handler before it has said where it stopped.
+                handler = self._late_copy_handler(handler)
             signal.signal(sig, handler)
 
+    def _late_copy_handler(self, old):
+        def handler(signum, frame):
+            if self._is_copy(signum):
+                return
+            signal.signal(signum, old)
+            if callable(old):
+                old(signum, frame)
+            elif old == signal.SIG_DFL:
+                signal.raise_signal(signum)
+
+        return handler
+
     def _on_signal(self, signum, frame) -> None:
+        """The first SIGINT/SIGTERM stops at the end of this step with a checkpoint; a new one
+        after it stops at once. Under a forwarding launcher the same signal again within
+        ``REPEAT_WINDOW_S`` (2 s) is the first one's copy and changes nothing; a different
+        signal, or the same one later, is the user's second request."""
+        if self._is_copy(signum):
+            return
         first = self._signal is None
         self._signal = signum
+        if first:
+            self._signal_t = time.monotonic()
         if self._phase == "saving" or (first and self._phase in ("train", "between")):
             if first:
-                print(f"\n[{self.name}] {signal.Signals(signum).name}: finishing this step, then saving a "
-                      "checkpoint (send it again to stop at once without saving this step).", flush=True)
+                again = "send it again 2 s or more later" if getattr(self, "_forwarded", False) else "send it again"
+                self._print(f"\n[{self.name}] {signal.Signals(signum).name}: finishing this step, then saving a "
+                            f"checkpoint ({again} to stop at once without saving this step).")
             return
         # A second signal, or one during an evaluation (whose starting state is on disk).
         raise TrainingInterrupted(
             f"[{self.name}] {signal.Signals(signum).name}: stopped at once; the checkpoint on disk is the last "
-            f"complete one. Continue with --resume {self.run_path}", 128 + signum)
+            f"complete one. Continue with --resume {self.run_path}" if self.dist.is_main else "", 128 + signum)
 
     def _raise_if_signalled(self) -> None:
         if self.dist.enabled:
             # A signal seen by any rank stops all of them at this same step (and the checkpoint
             # below is a collective). Ranks that have not seen it yet stop with SIGTERM's code.
             signum = self.dist.max_int(self._signal or 0)
+            if signum and self._signal is None:
+                self._signal_t = time.monotonic()  # its copy may still reach this rank
             self._signal = signum or None
         if self._signal is None:
             return
         self._save()
         raise TrainingInterrupted(
             f"[{self.name}] {signal.Signals(self._signal).name}: stopped at step {self.state.step}/"
-            f"{self.total_steps}, checkpoint saved. Continue with --resume {self.run_path}", 128 + self._signal)
+            f"{self.total_steps}, checkpoint saved. Continue with --resume {self.run_path}" if self.dist.is_main
+            else "", 128 + self._signal)
 
     def _print(self, *args) -> None:
         if self.dist.is_main:
