@@ -19,7 +19,10 @@ from __future__ import annotations
 
 import argparse
 import datetime as _dt
+import json
+import os
 import shlex
+import socket
 import signal
 import sys
 import threading
@@ -30,13 +33,16 @@ from typing import Any
 
 from .._utils.errors import UsageError
 from .._utils.io import atomic_write_bytes, atomic_write_json
-from .cell import attempt_records, cell_command, cell_state, stop_live
+from .cell import attempt_records, cell_command, cell_state, divergence_note, read_results, score_is_finite, stop_live
 from .engines import ENGINES
 from .grid import Cell, Grid, load_grid
 from .records import read_record, stale_run_note, sync_record
 from .table import collect, format_markdown, table_rows
 
-__all__ = ["main", "run_sweep", "summary_paths"]
+__all__ = ["FAILED", "main", "run_sweep", "summary_paths"]
+
+FAILED = ("failed", "diverged", "interrupted")  # statuses that make the sweep exit non-zero
+LOCK = ".sweep.lock"
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -103,9 +109,16 @@ def run_sweep(grid: Grid, *, engine: str = "local", dry_run: bool = False, colle
     cells = grid.cells()
     pending: list[Cell] = []
     status: dict[str, str] = {}
+    states: dict[str, str] = {}
     for c in cells:
-        state = cell_state(grid.run_dir(c))
-        if state == "finished":
+        state = states[c.key] = cell_state(grid.run_dir(c))
+        if state == "diverged":
+            # Its last finite checkpoint would train into the same divergence: failed, not retried.
+            status[c.key] = "diverged"
+            print(f"[sweep] {c.label()}: {divergence_note(read_results(grid.run_dir(c)))} in an earlier attempt; "
+                  f"not run again (it would diverge again): change its flags, or move {grid.run_dir(c)} aside",
+                  flush=True)
+        elif state == "finished":
             status[c.key] = "skipped"
             note = stale_run_note(grid, c)
             if note:
@@ -123,12 +136,26 @@ def run_sweep(grid: Grid, *, engine: str = "local", dry_run: bool = False, colle
         "command": command, "started_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
         "seeds": list(grid.seeds), "grid": grid.to_dict(),
         "engine_options": {k: v for k, v in engine_kw.items() if v is not None}}
+    if pending and not collect_only:
+        from .preflight import preflight
+
+        preflight(grid, pending, states)  # the scripts' own parsers, before any cell or file
+    sweep_lock = None if dry_run else _lock_sweep(grid, sweep_id)
     if not dry_run:
         _sync_records(grid, cells)
     n = len(cells)
     n_skip = sum(s == "skipped" for s in status.values())
     print(f"[sweep] {grid.name}: {n} cells, {n_skip} finished already (skipped), engine {engine}; runs in {grid.out}",
           flush=True)
+    try:
+        return _run(grid, engine, engine_kw, cells, pending, status, result, sweep_id, t0, summary_json, table_md,
+                    dry_run)
+    finally:
+        if sweep_lock is not None:
+            os.close(sweep_lock)
+
+
+def _run(grid, engine, engine_kw, cells, pending, status, result, sweep_id, t0, summary_json, table_md, dry_run):
     if dry_run:
         for c in cells:
             cmd = None if status[c.key] == "skipped" else shlex.join(cell_command(grid, c, cell_state(grid.run_dir(c))))
@@ -143,7 +170,8 @@ def run_sweep(grid: Grid, *, engine: str = "local", dry_run: bool = False, colle
         with lock:
             result["cells"] = _cell_records(grid, cells, status, sweep_id)
             result["counts"] = {s: sum(v == s for v in status.values()) for s in sorted(set(status.values()))}
-            result["table"] = table_rows(r for r in result["cells"] if r["finished"])
+            # A diverged cell is listed among its group's excluded seeds, never averaged.
+            result["table"] = table_rows(r for r in result["cells"] if r["finished"] or r["status"] == "diverged")
             result["wall_s"] = time.perf_counter() - t0
             atomic_write_json(summary_json, result)
 
@@ -164,7 +192,7 @@ def run_sweep(grid: Grid, *, engine: str = "local", dry_run: bool = False, colle
                 recs = attempt_records(grid, cell, sweep_id)
                 wall = sum(r.get("wall_s") or 0 for r in recs)
                 res = collect(grid, [cell])[0]
-                score = f", score {res['score']:.1f}" if res.get("score") is not None else ""
+                score = f", score {res['score']:.1f}" if res.get("score") is not None and score_is_finite(res) else ""
                 print(f"[sweep] {done[0]}/{len(pending)} {cell.label()}: {info['status']} after {len(recs)} "
                       f"attempt(s), {wall:.0f} s{score}", flush=True)
                 write()
@@ -185,7 +213,48 @@ def run_sweep(grid: Grid, *, engine: str = "local", dry_run: bool = False, colle
     atomic_write_bytes(table_md, (f"# Sweep {grid.name} ({engine})\n\n" + format_markdown(rows)).encode())
     print(f"[sweep] wrote {summary_json} and {table_md}")
     print(format_markdown(rows), end="")
+    stopped = [c for c in pending if status[c.key] == "interrupted"]
+    if engine == "ray" and stopped:
+        # Tune takes Ctrl-C itself (our handler never runs): it stops the trials and returns as
+        # if the experiment had ended. Their runs checkpointed; say so, and exit as Ctrl-C does.
+        from ..trainer.config import TrainingInterrupted
+
+        print(f"\n[sweep] SIGINT: Ray Tune stopped {len(stopped)} running cell(s) before they finished "
+              f"({', '.join(c.label() for c in stopped[:3])}{' ...' if len(stopped) > 3 else ''}); their checkpoints "
+              "are kept.", file=sys.stderr, flush=True)
+        raise TrainingInterrupted("[sweep] stopped by SIGINT; run the same command again to resume the interrupted "
+                                  "cells from their checkpoints.", 130)
     return result
+
+
+def _lock_sweep(grid: Grid, sweep_id: str) -> int:
+    """Hold ``<out>/.sweep.lock`` (``flock``) for this sweep: a second sweep over the same run
+    folders would retry the cells the first is running (their run locks fail) and write its
+    summary over the first's, calling finished cells failed. Dropped when this process ends,
+    however it ends (``kill -9`` included)."""
+    import fcntl
+
+    grid.out.mkdir(parents=True, exist_ok=True)
+    path = grid.out / LOCK
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        os.close(fd)
+        try:
+            held = json.loads(path.read_text())
+        except (OSError, ValueError):
+            held = {}
+        who = f"pid {held.get('pid', '?')}" + (f" on {held['host']}" if held.get("host") else "")
+        what = f", {held['grid_file']}" if held.get("grid_file") else ""
+        since = f", since {held['started_utc']}" if held.get("started_utc") else ""
+        raise UsageError(f"{grid.out}: another sweep is running on these run folders ({who}{what}{since}); wait "
+                         f"for it to end or stop it (kill {held.get('pid', 'PID')}), then run this again.") from None
+    os.ftruncate(fd, 0)
+    os.write(fd, json.dumps({"pid": os.getpid(), "host": socket.gethostname(), "sweep_id": sweep_id,
+                             "grid_file": grid.source,
+                             "started_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")}).encode())
+    return fd
 
 
 def _sync_records(grid: Grid, cells: list[Cell]) -> None:
@@ -271,7 +340,7 @@ def run_cli(argv: list[str] | None = None) -> None:
 
     def _main(a):
         res = main(a)
-        if any(c["status"] in ("failed", "interrupted") for c in res.get("cells", [])):
+        if any(c["status"] in FAILED for c in res.get("cells", [])):
             sys.exit(1)
 
     _stop_on_signals()

@@ -10,8 +10,8 @@ left a checkpoint); none of them schedules anything itself beyond what its libra
   submitted again, up to ``retries`` times.
 
 Each engine calls ``on_event(cell, event, info)`` as cells start and end, in the process that
-started the sweep, and returns ``{cell.key: status}``: ``finished``, ``failed`` or
-``not run (...)``.
+started the sweep, and returns ``{cell.key: status}``: ``finished``, ``failed``, ``diverged``
+(failed, never retried: it would diverge again), ``interrupted`` or ``not run (...)``.
 """
 
 from __future__ import annotations
@@ -27,13 +27,38 @@ from typing import Any
 
 from .._utils.errors import UsageError
 from .budget import expected_wall_s
-from .cell import PACKAGE_PARENT, CellFailed, cell_state, run_attempt, stop_live
+from .cell import PACKAGE_PARENT, CellFailed, attempt_records, cell_state, run_attempt, stop_live
 from .grid import Cell, Grid
 
 __all__ = ["ENGINES", "connect_ray", "run_local", "run_ray", "run_submitit"]
 
 Event = Callable[[Cell, str, dict], None]
 _SINKS: dict[str, Event] = {}  # sweep id -> its on_event, for the Ray Tune callback
+_GRIDS: dict[str, Grid] = {}  # sweep id -> its grid, for the callback's status of a trial
+
+
+def final_status(rec: dict) -> str | None:
+    """The cell's status after an attempt that no retry can change, else None: a run that
+    diverged, or a run folder another process holds (a run started by hand, another sweep)."""
+    if not rec.get("final"):
+        return None
+    if rec.get("locked_by") is not None:
+        return f"not run (run folder in use by pid {rec['locked_by']})"
+    return "diverged"
+
+
+def status_from_run(grid: Grid, cell: Cell, sweep_id: str, errored: bool) -> str:
+    """What a cell's run folder and this sweep's attempt records say, whatever an engine
+    reported: Ray Tune calls a trial it stopped at Ctrl-C terminated, not failed."""
+    state = cell_state(grid.run_dir(cell))
+    if state == "finished":
+        return "finished"
+    if state == "diverged":
+        return "diverged"
+    recs = attempt_records(grid, cell, sweep_id)
+    if recs and final_status(recs[-1]):
+        return final_status(recs[-1])  # type: ignore[return-value]
+    return "failed" if errored or (recs and not recs[-1].get("ok")) else "interrupted"
 
 
 # ---------------------------------------------------------------------- local
@@ -100,6 +125,8 @@ def run_local(grid: Grid, cells: Sequence[Cell], *, sweep_id: str, on_event: Eve
                 on_event(cell, "attempt", rec)
             if rec["ok"]:
                 return "finished"
+            if final_status(rec):
+                return final_status(rec)  # type: ignore[return-value]
             if stopping.is_set():  # stopped by the sweep's interrupt (it checkpointed): not a failure to retry
                 return "interrupted"
         return "failed"
@@ -129,6 +156,9 @@ def _ray_trial(config: dict, grid: Grid, sweep_id: str) -> None:
     from ray import tune
 
     rec = run_attempt(grid, Cell(**config["cell"]), sweep_id=sweep_id, engine="ray")
+    if not rec["ok"] and rec.get("final"):  # no retry can change it: the sweep reads its status from the run folder
+        tune.report({"finished": False, "attempt": rec["attempt"], "attempt_wall_s": rec["wall_s"]})
+        return
     if not rec["ok"]:
         raise CellFailed(f"{Cell(**config['cell']).label()}: attempt {rec['attempt']} exited {rec['rc']}: "
                          f"{rec.get('detail', '')}")
@@ -191,6 +221,7 @@ def _tune(grid: Grid, cells: Sequence[Cell], *, sweep_id: str, on_event: Event, 
     # Tune pickles its callbacks with the experiment state: the callback holds only the sweep id,
     # the driver-side sink stays in this process.
     _SINKS[sweep_id] = on_event
+    _GRIDS[sweep_id] = grid
 
     class Progress(tune.Callback):
         def __init__(self, sweep_id: str):
@@ -208,7 +239,9 @@ def _tune(grid: Grid, cells: Sequence[Cell], *, sweep_id: str, on_event: Event, 
             self._emit(trial, "attempt", {"ok": False, "rc": "see log", "detail": "trial failed; Tune retries it"})
 
         def on_trial_complete(self, iteration, trials, trial, **info):
-            self._emit(trial, "done", {"status": "finished"})
+            grid, cell = _GRIDS.get(self.sweep_id), Cell(**trial.config["cell"])
+            status = "finished" if grid is None else status_from_run(grid, cell, self.sweep_id, errored=False)
+            self._emit(trial, "done", {"status": status})
 
         def on_trial_error(self, iteration, trials, trial, **info):
             self._emit(trial, "done", {"status": "failed"})
@@ -231,10 +264,12 @@ def _tune(grid: Grid, cells: Sequence[Cell], *, sweep_id: str, on_event: Event, 
         out = {}
         for r in results:
             cell = Cell(**r.config["cell"])
-            out[cell.key] = "failed" if r.error is not None else "finished"
+            # Not r.error alone: a trial Tune stopped at Ctrl-C has none, and its run did not finish.
+            out[cell.key] = status_from_run(grid, cell, sweep_id, errored=r.error is not None)
         return out
     finally:
         _SINKS.pop(sweep_id, None)
+        _GRIDS.pop(sweep_id, None)
 
 
 def _sink(sweep_id: str) -> Event | None:
@@ -300,8 +335,8 @@ def run_submitit(grid: Grid, cells: Sequence[Cell], *, sweep_id: str, on_event: 
         except Exception as err:  # noqa: BLE001 - the job died (node failure, time limit): retry it
             rec = {"ok": False, "rc": None, "detail": f"submitit job {job.job_id}: {str(err).strip().splitlines()[-1]}"}
         on_event(cell, "attempt", rec)
-        if rec["ok"] or tries[cell.key] > grid.retries:
-            status[cell.key] = "finished" if rec["ok"] else "failed"
+        if rec["ok"] or final_status(rec) or tries[cell.key] > grid.retries:
+            status[cell.key] = "finished" if rec["ok"] else (final_status(rec) or "failed")
             on_event(cell, "done", {"status": status[cell.key]})
         else:
             live += submit([cell])
