@@ -142,3 +142,78 @@ def test_one_process_run_is_one_segment_and_a_same_world_resume_extends_it():
     assert t._world_segments() == [{"from_step": 0, "to_step": 9, "world_size": 1}]
     t.dist = DistInfo(rank=0, world_size=4)
     assert t._world_segments()[-1] == {"from_step": 4, "to_step": 9, "world_size": 4}
+
+
+# ---------------------------------------------------------------------------- 3. nodes without a shared disk
+def _node_reports(root: Path) -> list[dict]:
+    return [json.loads((root / f"rank{r}.json").read_text()) for r in range(3)]
+
+
+@pytest.mark.slow
+@needs_torchrun
+def test_one_writer_per_node_and_a_node_failure_stops_every_rank(tmp_path):
+    worker = str(REPO / "tests" / "_node_worker.py")
+    # The old order (rank 0, then all others at once): node b's two ranks write at once.
+    _check(_torchrun([worker, str(tmp_path / "old"), "main_first"], n=3))
+    old = _node_reports(tmp_path / "old")
+    assert sum("FileExistsError" in str(r["phase1"]) for r in old) == 1
+    assert len(list((tmp_path / "old" / "node-b").glob("generated-by-*"))) == 2
+    # Node first: rank 0, then node b's first rank, then its other rank (which finds the copy).
+    _check(_torchrun([worker, str(tmp_path / "new"), "node_first"], n=3))
+    new = _node_reports(tmp_path / "new")
+    assert [r["phase1"] for r in new] == ["hopper"] * 3
+    assert [p.name for p in (tmp_path / "new" / "node-b").glob("generated-by-*")] == ["generated-by-1"]
+    assert [p.name for p in (tmp_path / "new" / "node-a").glob("generated-by-*")] == ["generated-by-0"]
+    # A failure on node b's first rank reaches every rank, naming the rank and its host.
+    host = socket.gethostname()
+    assert new[1]["phase2"] == "RuntimeError: no dataset here\nsecond line"
+    for r in (0, 2):
+        assert new[r]["phase2"] == f"UsageError: rank {r}: rank 1 ({host}) failed: no dataset here"
+
+
+def _two_nodes(script: str, args: list[str], roots: list[Path], port: int) -> list[subprocess.CompletedProcess]:
+    """``torchrun --nnodes 2`` twice on this machine (static rendezvous on localhost), node n
+    with its own Minari and cache roots: two nodes without a shared file system."""
+    procs = []
+    for node, root in enumerate(roots):
+        cmd = [TORCHRUN, "--nnodes=2", "--nproc_per_node=1", f"--node_rank={node}", "--rdzv_backend=static",
+               "--master_addr=127.0.0.1", f"--master_port={port}", script, *args]
+        env = _env(MINARI_DATASETS_PATH=str(root / "minari"), TORCHRL_LAMO_CACHE=str(root / "cache"))
+        procs.append(subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True))
+    out = []
+    for p in procs:
+        stdout, stderr = p.communicate(timeout=300)
+        out.append(subprocess.CompletedProcess(p.args, p.returncode, stdout, stderr))
+    return out
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.slow
+@needs_torchrun
+def test_nodes_holding_different_copies_of_the_data_refuse_to_train(tmp_path):
+    from _tiny_minari import rollout_episodes, write_dataset
+
+    roots = [tmp_path / "node0", tmp_path / "node1"]
+    write_dataset(roots[0] / "minari", rollout_episodes(limits=(30, 40, 25, 50, 20, 35), seed=3))
+    write_dataset(roots[1] / "minari", rollout_episodes(limits=(30, 40, 25, 50, 20, 35), seed=4))  # other data
+    out = tmp_path / "run"
+    procs = _two_nodes(str(REPO / "examples" / "offline_dt.py"),
+                       ["--preset", "smoke", "--threads", "1", "--no-progress", "--out", str(out)], roots, _free_port())
+    logs = [p.stdout + p.stderr for p in procs]
+    assert all(p.returncode != 0 for p in procs), logs
+    host = socket.gethostname()
+    want = f"error: the ranks do not hold the same data for --dataset hopper-medium: rank 0 ({host}): fingerprint "
+    line = next((ln for ln in logs[0].splitlines() if ln.startswith(want)), None)
+    assert line is not None, logs[0][-3000:]
+    assert "shared file system" in line
+    fp0, fp1 = line[len(want):].split(". Give")[0].split(f"; rank 1 ({host}): ")
+    assert fp0 != fp1 and len(fp0) == len(fp1) == 16
+    # One line from the script, no traceback of ours (torchrun adds its own report of the exit code).
+    ours = [ln for ln in "".join(logs).splitlines() if ln.strip().startswith("File ") and str(REPO) in ln]
+    assert not ours, ours
+    assert not (out / "checkpoint_state.pt").exists()  # refused before any training step

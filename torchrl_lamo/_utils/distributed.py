@@ -9,10 +9,16 @@ touches nothing, so every helper here is a no-op on one process.
 
 The plan a distributed run follows (``OfflineSession`` / ``OfflineTrainer``):
 
+* the data: rank 0 loads (or generates) the dataset first, then the first rank of each other
+  node, then the rest (:meth:`DistInfo.node_first`: one writer per node, whether or not the
+  nodes share a file system); before training every rank's data fingerprint is compared with
+  rank 0's (:meth:`DistInfo.check_same_data`);
 * the global batch is ``--batch-size``; each rank samples ``batch_size / N`` segments from the
   same kept trajectories with its own stream (:func:`rank_seed`), and
   ``DistributedDataParallel`` averages the gradients, so N ranks train like one process with
-  the global batch (up to the order of float sums);
+  the global batch (up to the order of float sums). A masked loss divides each rank's sum by
+  its share of all ranks' valid count (:func:`valid_share`), so padding does not up-weight the
+  rank with fewer valid steps;
 * evaluation episodes are split across ranks and gathered; the round's rows are the same on
   every rank;
 * only rank 0 writes (run folder, results, logs, checkpoints); a checkpoint holds every rank's
@@ -32,7 +38,7 @@ if TYPE_CHECKING:
     import torch
 
 __all__ = ["DistInfo", "init_distributed", "rank_seed", "per_rank", "RANK_SEED_BASE", "data_parallel_world",
-           "valid_share"]
+           "valid_share", "kept_data_fingerprint"]
 
 T = TypeVar("T")
 
@@ -147,6 +153,59 @@ class DistInfo:
             raise UsageError(f"rank {self.rank}: rank 0 failed: {message.splitlines()[0] if message else ''}")
         return result if self.is_main else fn()
 
+    def node_first(self, fn: Callable[[], T]) -> T:
+        """Run ``fn`` on rank 0, then on the first rank of each other node (``LOCAL_RANK`` 0),
+        then on every other rank: one rank of a node at a time makes what the node's disk lacks
+        (a dataset to generate, a cache to build) and the node's other ranks then read it.
+
+        On a shared file system the first ranks of the other nodes find rank 0's copy; without
+        one, each node generates its own (compare what they hold with :meth:`check_same_data`).
+        An exception on any rank is raised on every rank, as a ``UsageError`` naming the rank
+        and host that failed, so no rank waits forever for one that failed."""
+        if not self.enabled:
+            return fn()
+        from .errors import UsageError
+
+        stage = 0 if self.is_main else 1 if self.local_rank == 0 else 2
+        result = None
+        for turn in range(3):
+            message, error = None, None
+            if stage == turn:
+                try:
+                    result = fn()
+                except Exception as err:  # noqa: BLE001 - re-raised below, on every rank
+                    message, error = f"{err}" or type(err).__name__, err
+            failed = [(r, host, m) for r, (host, m) in enumerate(self.all_gather_object((_host(), message)))
+                      if m is not None]
+            if error is not None:
+                raise error
+            if failed:
+                r, host, m = failed[0]
+                raise UsageError(f"rank {self.rank}: rank {r} ({host}) failed: {m.splitlines()[0]}")
+        return result
+
+    def check_same_data(self, fingerprint: str, what: str) -> None:
+        """Every rank compares the fingerprint of the data it holds with rank 0's (an all-gather
+        of one short string). A mismatch (nodes without a shared file system holding different
+        copies of ``what``) is a ``UsageError`` on every rank naming the ranks, hosts and both
+        fingerprints, before any training step."""
+        if not self.enabled:
+            return
+        from .errors import UsageError
+
+        held = self.all_gather_object((_host(), str(fingerprint)))
+        host0, fp0 = held[0]
+        groups: dict[str, list[str]] = {}
+        for r, (h, f) in enumerate(held):
+            if f != fp0:
+                groups.setdefault(f, []).append(f"{r} ({h})")
+        if groups:
+            others = "; ".join(f"rank{'s' if len(rs) > 1 else ''} {', '.join(rs)}: {f[:16]}" for f, rs in groups.items())
+            raise UsageError(
+                f"the ranks do not hold the same data for {what}: rank 0 ({host0}): fingerprint {fp0[:16]}; "
+                f"{others}. Give every node the same copy (generate or download it on one node and copy it to "
+                "the others, or put MINARI_DATASETS_PATH on a shared file system).")
+
     def _device(self):
         import torch
 
@@ -161,6 +220,33 @@ class DistInfo:
 
             if dist.is_initialized():
                 dist.destroy_process_group()
+
+
+def _host() -> str:
+    import socket
+
+    return socket.gethostname()
+
+
+def kept_data_fingerprint(buffer) -> str:
+    """A content hash of a replay buffer's kept, preprocessed data (its ``storage_data`` and
+    normalisation statistics), for :meth:`DistInfo.check_same_data` when the loader recorded
+    no fingerprint."""
+    import hashlib
+
+    import numpy as np
+    import torch
+
+    h = hashlib.sha256()
+    td = buffer.storage_data
+    parts = [(str(k), td.get(k)) for k in sorted(td.keys(include_nested=True, leaves_only=True), key=str)]
+    parts += [("obs_loc", torch.as_tensor(buffer.obs_loc)), ("obs_scale", torch.as_tensor(buffer.obs_scale))]
+    for name, value in parts:
+        arr = np.ascontiguousarray(torch.as_tensor(value).detach().cpu().numpy())
+        h.update(f"{name}:{arr.dtype.str}:{arr.shape};".encode())
+        h.update(memoryview(arr).cast("B"))
+    h.update(f"return_scale:{float(buffer.return_scale)!r}".encode())
+    return h.hexdigest()[:32]
 
 
 def per_rank(total: int, info: DistInfo, flag: str) -> int:

@@ -12,7 +12,7 @@ from typing import Any
 
 import torch
 
-from .._utils.distributed import init_distributed, per_rank, rank_seed
+from .._utils.distributed import init_distributed, kept_data_fingerprint, per_rank, rank_seed
 from .._utils.errors import UsageError
 from .._utils.runtime import hardware, resolve_device, versions
 from .._utils.seeds import eval_episode_seed
@@ -72,11 +72,15 @@ class OfflineSession:
         self.run_path = Path(cfg.out)
         # On --resume, the data the run started on (pinned in its folder): another id or other content is refused.
         pinned = self.run.pinned_data() if self.run is not None and cfg.resume else None
-        # Rank 0 first: it generates a missing dataset while the others wait, then they read it.
-        self.data, self.dataset_info = self.dist.main_first(lambda: load_offline_data(
+        # Rank 0 first, then the first rank of each other node, then the rest: one rank per node
+        # generates a missing dataset (or builds its cache) while the node's others wait.
+        self.data, self.dataset_info = self.dist.node_first(lambda: load_offline_data(
             cfg.dataset, self.task, ratio=cfg.ratio, seed=cfg.seed, context_len=cfg.context_len,
             batch_size=self.batch_size, generate_transitions=cfg.generate_transitions, data_seed=cfg.data_seed,
             progress=cfg.progress, pinned=pinned, run_path=cfg.out))
+        # Nodes without a shared file system each hold their own copy: train only if all are the same.
+        self.dist.check_same_data(self.dataset_info.get("fingerprint") or kept_data_fingerprint(self.data),
+                                  f"--dataset {cfg.dataset}")
         if self.run is not None and not (pinned or {}).get("fingerprint"):
             self.run.pin_data({"dataset": cfg.dataset, "resolved_id": self.data.dataset_id,
                                "fingerprint": self.dataset_info["fingerprint"], "ratio": cfg.ratio, "seed": cfg.seed,
