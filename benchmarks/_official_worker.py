@@ -207,7 +207,7 @@ class OfficialStep:
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(allow_abbrev=False, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--official-dir", required=True)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--batch", type=int, default=64)

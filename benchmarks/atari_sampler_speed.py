@@ -64,7 +64,7 @@ def bench(rb: FrameReplayBuffer, repeats: int) -> dict:
 
 
 def main():
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(allow_abbrev=False, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--transitions", type=int, default=300_000)
     ap.add_argument("--dataset", default="torchrl_lamo/breakout/medium-50k-seed0-v0")
     ap.add_argument("--threads", type=int, nargs="+", default=[1, 2])

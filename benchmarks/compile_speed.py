@@ -137,7 +137,7 @@ def differences(args, precision: str) -> dict:
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p = argparse.ArgumentParser(allow_abbrev=False, description=__doc__.split("\n")[0])
     p.add_argument("--backbone", default="smollm2-135m")
     p.add_argument("--n-layers", type=int, default=2)
     p.add_argument("--batch-size", type=int, default=16)

@@ -70,7 +70,7 @@ def worker(args) -> None:
 
 
 def main(argv=None) -> None:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(allow_abbrev=False, description=__doc__.splitlines()[0])
     p.add_argument("--procs", default="1,2", help="comma-separated process counts")
     p.add_argument("--repeats", type=int, default=3, help="interleaved launches per process count")
     p.add_argument("--rounds", type=int, default=2, help="timed rounds per launch")

@@ -162,7 +162,7 @@ def _batched_round(ev, actor, seeds, timer, n_envs: int, flop_batched: float) ->
 
 
 def main(argv=None) -> dict:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(allow_abbrev=False, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     p.add_argument("--backbone", default="gpt2", help="backbone name (random init unless --pretrained)")
     p.add_argument("--pretrained", action="store_true")

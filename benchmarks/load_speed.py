@@ -216,7 +216,7 @@ def _dist_version(dist: str) -> str | None:
 
 
 def main(argv=None) -> dict:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p = argparse.ArgumentParser(allow_abbrev=False, description=__doc__.split("\n")[0])
     p.add_argument("--sections", default="load,startup,lm-dropout")
     p.add_argument("--n-layers", type=int, default=2, help="blocks kept (the cpu preset: 2)")
     p.add_argument("--warm-repeats", type=int, default=3)

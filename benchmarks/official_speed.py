@@ -361,7 +361,7 @@ DIFFERENCES = [
 
 # --------------------------------------------------------------------------- driver
 def main(argv=None) -> dict | None:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(allow_abbrev=False, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--official-dir", required=True, help="checkout of the official LaMo repository (or its "
                                                          "experiment-d4rl folder), outside this repository")
     p.add_argument("--official-python", required=True, help="python of the venv with the official code's pins")

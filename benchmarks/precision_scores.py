@@ -42,7 +42,7 @@ def run_one(precision: str, seed: int, runs: Path) -> dict:
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p = argparse.ArgumentParser(allow_abbrev=False, description=__doc__.split("\n")[0])
     p.add_argument("--seeds", default="0,1,2")
     p.add_argument("--runs-dir", default=str(ROOT / "runs" / "precision"))
     p.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "precision_cpu"))

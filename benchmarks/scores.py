@@ -364,7 +364,7 @@ def plot(result: dict, path: Path) -> None:
 
 
 def main(argv=None) -> dict:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(allow_abbrev=False, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--grid", default=None,
                    help="a sweep GRID.yaml: its cells replace --preset/--tasks/--ratios/--seeds/--algos/--extra")
     p.add_argument("--preset", default="cpu", help="preset of every example script: smoke, cpu or paper")

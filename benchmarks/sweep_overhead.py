@@ -30,7 +30,7 @@ RESULTS = ROOT / "benchmarks" / "results"
 
 def _cell(argv: list[str]) -> None:
     """The trivial cell: parse the example flags the sweep passes and write a finished results.json."""
-    p = argparse.ArgumentParser()
+    p = argparse.ArgumentParser(allow_abbrev=False)
     for flag in ("--preset", "--env", "--ratio", "--seed", "--out", "--resume"):
         p.add_argument(flag)
     args, _ = p.parse_known_args(argv)
@@ -109,7 +109,7 @@ def measure(kind: str, sizes: list[int], tmp: Path) -> dict:
 def main(argv=None) -> dict:
     if argv is None and "--cell" in sys.argv[1:]:
         return _cell(sys.argv[1:])
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(allow_abbrev=False, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--trivial", default="2,16", help="grid sizes of trivial cells (empty: skip)")
     p.add_argument("--smoke", default="1,3", help="grid sizes of smoke cells (empty: skip)")
     p.add_argument("--out", default=str(RESULTS / "sweep_overhead.json"))

@@ -529,7 +529,7 @@ def write_markdown(result: dict, path: Path) -> None:
 
 
 def main(argv=None) -> dict | None:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(allow_abbrev=False, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--rows", default=",".join(DEFAULT_ROWS), help=f"comma list of {ALL_ROWS} or 'all'")
     p.add_argument("--reference", default="lamo-gpt2", help="row the others are expressed against")
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")

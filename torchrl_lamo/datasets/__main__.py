@@ -14,36 +14,38 @@ import argparse
 import json
 import sys
 
+from .._utils.cli_args import ArgumentParser, nonneg_float, nonneg_int, positive_int, seed_int, unit_ratio
+
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m torchrl_lamo.datasets", description=__doc__,
+    parser = ArgumentParser(prog="python -m torchrl_lamo.datasets", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="cmd", required=True)
 
     g = sub.add_parser("generate", help="generate a medium dataset from the committed behaviour policy")
     g.add_argument("name", help="hopper-medium, halfcheetah-medium, walker2d-medium, reacher2d-medium, breakout-medium, "
                                 "pong-medium, qbert-medium, kitchen-complete, kitchen-partial or kitchen-mixed")
-    g.add_argument("--transitions", type=int, default=None,
+    g.add_argument("--transitions", type=positive_int, default=None,
                    help="minimum transitions (whole episodes; default 1,000,000; Kitchen: the Minari port's size, partial 136,950); any other "
                         "size (or a --seed other than 0) is written under its own id, "
                         "torchrl_lamo/<task>/medium-<N>-seed<S>-v0, never under the canonical "
                         "torchrl_lamo/<task>/medium-v0 (kitchen: torchrl_lamo/kitchen/scripted-<kind>-...)")
-    g.add_argument("--seed", type=int, default=0)
+    g.add_argument("--seed", type=seed_int, default=0)
     g.add_argument("--out", default=None, help="Minari datasets root (default $MINARI_DATASETS_PATH or ~/.minari/datasets)")
     g.add_argument("--policy", default=None, help="a policy .safetensors instead of the committed one")
-    g.add_argument("--num-envs", type=int, default=32)
-    g.add_argument("--workers", type=int, default=0,
+    g.add_argument("--num-envs", type=positive_int, default=32)
+    g.add_argument("--workers", type=nonneg_int, default=0,
                    help="step the envs in worker processes (gymnasium AsyncVectorEnv); the data are the same")
 
     t = sub.add_parser("train-policy", help="train (or resume) a SAC behaviour policy to D4RL-medium level")
     t.add_argument("task", help="hopper, halfcheetah, walker2d or reacher2d")
-    t.add_argument("--steps", type=int, default=1_000_000, help="max environment steps")
-    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--steps", type=positive_int, default=1_000_000, help="max environment steps")
+    t.add_argument("--seed", type=seed_int, default=0)
     t.add_argument("--workdir", default=None, help="checkpoint/log folder (default runs/behavior/<task>)")
     t.add_argument("--out-dir", default=None, help="where the actor + card go (default: the package's policies/)")
-    t.add_argument("--eval-every", type=int, default=2500)
-    t.add_argument("--eval-episodes", type=int, default=20)
-    t.add_argument("--threads", type=int, default=1)
+    t.add_argument("--eval-every", type=positive_int, default=2500)
+    t.add_argument("--eval-episodes", type=positive_int, default=20)
+    t.add_argument("--threads", type=positive_int, default=1)
     t.add_argument("--logger", default="csv", choices=["none", "csv", "tensorboard", "wandb", "mlflow"],
                    help="torchrl logger for the SAC scalars, under <workdir>/logs (log.csv is written too)")
     t.add_argument("--export-closest", action="store_true",
@@ -51,19 +53,19 @@ def main(argv=None) -> int:
 
     c = sub.add_parser("controller-card", help="evaluate an Atari RAM controller and write its card (policies/)")
     c.add_argument("task", help="breakout, qbert or pong")
-    c.add_argument("--episodes", type=int, default=20)
-    c.add_argument("--seed", type=int, default=10_000, help="reset seeds seed*10**6 + k")
+    c.add_argument("--episodes", type=positive_int, default=20)
+    c.add_argument("--seed", type=seed_int, default=10_000, help="reset seeds seed*10**6 + k")
     c.add_argument("--out", default=None, help="card path (default torchrl_lamo/datasets/policies/<task>-medium.json)")
 
     k = sub.add_parser("kitchen-controller", help="run the scripted Kitchen controller: subtasks per episode")
-    k.add_argument("--episodes", type=int, default=20)
-    k.add_argument("--seed", type=int, default=0, help="reset seeds seed*10**6 + k (those of generate)")
-    k.add_argument("--noise", type=float, default=0.05, help="action noise std (the generator's)")
+    k.add_argument("--episodes", type=positive_int, default=20)
+    k.add_argument("--seed", type=seed_int, default=0, help="reset seeds seed*10**6 + k (those of generate)")
+    k.add_argument("--noise", type=nonneg_float, default=0.05, help="action noise std (the generator's)")
 
     i = sub.add_parser("info", help="where a dataset resolves, its size, mean return and normalised score")
     i.add_argument("name")
-    i.add_argument("--ratio", type=float, default=1.0)
-    i.add_argument("--seed", type=int, default=0)
+    i.add_argument("--ratio", type=unit_ratio, default=1.0)
+    i.add_argument("--seed", type=seed_int, default=0)
 
     args = parser.parse_args(argv)
     from ..envs.tasks import get_task

@@ -31,6 +31,7 @@ import uuid
 from pathlib import Path
 from typing import Any
 
+from .._utils.cli_args import ArgumentParser, nonneg_int, positive_float, positive_int
 from .._utils.errors import UsageError
 from .._utils.io import atomic_write_bytes, atomic_write_json
 from .cell import attempt_records, cell_command, cell_state, divergence_note, read_results, score_is_finite, stop_live
@@ -46,23 +47,23 @@ LOCK = ".sweep.lock"
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m torchrl_lamo.sweep", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = ArgumentParser(prog="python -m torchrl_lamo.sweep", description=__doc__,
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("grid", help="the GRID.yaml (docs/sweeps.md)")
     p.add_argument("--engine", choices=sorted(ENGINES), default="local", help="who runs the cells (default local)")
     p.add_argument("--out", default=None, help="run folders' root (replaces the grid's out)")
-    p.add_argument("--retries", type=int, default=None, help="retries of a failed cell (replaces the grid's)")
-    p.add_argument("--max-concurrent", type=int, default=None,
+    p.add_argument("--retries", type=nonneg_int, default=None, help="retries of a failed cell (replaces the grid's)")
+    p.add_argument("--max-concurrent", type=positive_int, default=None,
                    help="cells at once (local: default 1; ray: default as many as the resources allow; "
                         "submitit on SLURM: the array parallelism)")
     p.add_argument("--address", default=None, help="ray: attach to this running Ray head (auto, or host:6379)")
-    p.add_argument("--num-cpus", type=int, default=None, help="ray: CPUs of the local instance (default all)")
-    p.add_argument("--num-gpus", type=int, default=None, help="ray: GPUs of the local instance (default all)")
+    p.add_argument("--num-cpus", type=positive_int, default=None, help="ray: CPUs of the local instance (default all)")
+    p.add_argument("--num-gpus", type=nonneg_int, default=None, help="ray: GPUs of the local instance (default all)")
     p.add_argument("--submitit-cluster", default=None, choices=["slurm", "local"],
                    help="submitit: the executor (default: slurm where sbatch is found, else local)")
     p.add_argument("--submitit-param", action="append", default=[], metavar="KEY=VALUE",
                    help="submitit: an executor parameter, e.g. slurm_partition=gpu (repeatable)")
-    p.add_argument("--time-budget", type=float, default=None,
+    p.add_argument("--time-budget", type=positive_float, default=None,
                    help="local: start no new cell after this many seconds, nor one that its method's finished "
                         "cells (run folders, records) say would end after them")
     p.add_argument("--summary", default=None, help="the summary JSON (default <out>/sweep_summary.json)")
