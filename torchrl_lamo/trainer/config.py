@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import difflib
 import importlib.util
 import json
 import math
@@ -32,6 +31,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, Union
 
+from .._utils.cli_args import MAX_SEED, ArgumentParser, OneLineErrors
 from .._utils.errors import UsageError, UserError, TrainingDiverged
 
 __all__ = ["UsageError", "BaseConfig", "paper_backbone", "paper_task_row", "parse_config", "cli", "config_to_yaml", "load_config_file", "TrainingInterrupted",
@@ -216,7 +216,6 @@ class BaseConfig:
               f"{self.eval_max_steps} steps)")
 
 
-MAX_SEED = 2**32 - 1
 _ENV_BYTES = 1 << 20
 _GIB = 1 << 30
 
@@ -304,6 +303,10 @@ def _show(value) -> str:
     return repr(value) if isinstance(value, (str, list, dict)) or value is None else str(value)
 
 
+def _yaml(value) -> str:
+    return json.dumps(value) if isinstance(value, (bool, list, dict)) or value is None else _show(value)
+
+
 def _field_types(config_cls) -> dict[str, Any]:
     """Field name -> resolved type hint (the dataclasses use ``from __future__ import annotations``)."""
     return typing.get_type_hints(config_cls)
@@ -363,8 +366,10 @@ def _checked_values(values: dict[str, Any], config_cls, where: str) -> dict[str,
     for k, v in values.items():
         try:
             out[k] = _coerce(v, hints[k]) if k in hints else v
+            if isinstance(out[k], float) and not math.isfinite(out[k]):
+                raise ValueError("must be a finite number")
         except ValueError as err:
-            raise UsageError(f"{where}: {k}: {_show(v)} {err} (the {_flag(k)} flag).") from None
+            raise UsageError(f"{where}: {k}: {_yaml(v)}: {err} (the {_flag(k)} flag).") from None
     return out
 
 
@@ -468,7 +473,7 @@ def parse_config(config_cls, presets: dict[str, dict], argv=None, *, description
     argv = list(sys.argv[1:] if argv is None else argv)
     # Never abbreviations: "--rat 0.5" must not quietly mean --ratio (nor, on a resume, slip past
     # the guard below); every parse error is one line.
-    pre = _OneLineParser(add_help=False, allow_abbrev=False)
+    pre = ArgumentParser(add_help=False)
     pre.add_argument("--preset", default=None)
     pre.add_argument("--config", default=None)
     pre.add_argument("--resume", default=None)
@@ -481,7 +486,7 @@ def parse_config(config_cls, presets: dict[str, dict], argv=None, *, description
     if known.preset is not None and known.preset not in presets:
         raise UsageError(f"--preset {known.preset}: choose one of {', '.join(sorted(presets))}.")
 
-    parser = _hf_parser(HfArgumentParser)(config_cls, description=description, allow_abbrev=False)
+    parser = _hf_parser(HfArgumentParser)(config_cls, description=description)
     # Not a field: an action of this invocation, never saved, allowed with --resume.
     parser.add_argument(PRINT_CONFIG, action="store_true", dest=_PRINT_DEST,
                         help="print the resolved config (defaults < preset < --config < flags, or the run's "
@@ -549,38 +554,10 @@ def _same(a, b) -> bool:
                                               and not isinstance(a, bool) and not isinstance(b, bool) and a == b)
 
 
-def _one_line_error(parser: argparse.ArgumentParser, message: str):
-    """argparse's error as one ``error: ...`` line (exit 2), no usage block; an unknown flag that
-    starts a known one (an abbreviation) or resembles one says which."""
-    hints = []
-    m = re.match(r"unrecognized arguments: (.*)", message)
-    if m:
-        known = sorted(o for o in parser._option_string_actions if o.startswith("--") and "_" not in o)
-        for tok in m.group(1).split():
-            flag = tok.split("=", 1)[0]
-            if not flag.startswith("--"):
-                continue
-            near = [o for o in known if o.startswith(flag)] or difflib.get_close_matches(flag, known, n=1, cutoff=0.75)
-            if near:
-                hints.append(f"{flag} is not a flag (never abbreviated): did you mean {' or '.join(near[:3])}?")
-    message = message.rstrip(".")
-    print(f"error: {message}; {' '.join(hints)}" if hints else f"error: {message} (see --help).", file=sys.stderr)
-    sys.exit(2)
-
-
-class _OneLineParser(argparse.ArgumentParser):
-    def error(self, message):  # noqa: D102 - argparse's hook
-        _one_line_error(self, message)
-
-
 def _hf_parser(base):
-    """``HfArgumentParser`` whose errors are one line (a subclass made on first use: transformers is
-    imported lazily)."""
-    class _Parser(base):
-        def error(self, message):  # noqa: D102 - argparse's hook
-            _one_line_error(self, message)
-
-    return _Parser
+    """``HfArgumentParser`` without abbreviations and with one-line errors (a subclass made on
+    first use: transformers is imported lazily)."""
+    return type("OneLineHfArgumentParser", (OneLineErrors, base), {})
 
 
 # ---------------------------------------------------------------------- entry point
