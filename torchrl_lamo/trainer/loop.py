@@ -236,7 +236,9 @@ class OfflineTrainer:
                 self._bar.update(1)
                 return total
             row = {"step": st.step, "lr": self.scheduler.get_last_lr()[0]}
-            # The global batch's losses: each rank's (its share's) mean, averaged over the ranks.
+            # The global batch's losses: the mean over the ranks of each rank's value (a masked
+            # loss divides by the rank's share of the global valid count, so this is the global
+            # batch's masked mean, with or without padding).
             row.update(self.dist.mean_floats({k: float(v.detach()) for k, v in losses.items()}))
             row["grad_norm"] = float(grad_norm)
             st.train_log.append(row)
