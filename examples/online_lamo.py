@@ -1,0 +1,450 @@
+"""LaMo fine-tuned online (the Online Decision Transformer's recipe) on TorchRL collectors, one file.
+
+Offline phase: the policy of an offline LaMo run folder (``--init-from DIR``, a run of
+``examples/offline_lamo.py``), or ``--offline-steps N`` of ODT's pre-training here on the same
+data. Online phase: a stochastic LaMo actor (``TanhNormal``, ODT's log-std head) explores in a
+TorchRL ``Collector`` over a batched ``SerialEnv`` of the task, conditioned on ODT's fixed
+optimistic online return target; each rollout's trajectories enter a trajectory replay buffer
+(``torchrl.data.ReplayBuffer``: the offline trajectories first, online ones relabelled with the
+returns they achieved, oldest evicted) and ``--updates-per-rollout`` updates of TorchRL's
+``OnlineDTLoss`` (log-likelihood plus a learned temperature times the entropy, target entropy
+-act_dim; averaged over real steps) follow; the language term is optional (``--lm-weight``).
+Evaluation is the offline scripts' (deterministic action, the same episodes' seeds rule) at the
+end of the offline phase and every ``--online-eval-every`` online env steps. docs/online.md.
+
+    python examples/online_lamo.py --preset smoke --generate-transitions 5000 --out runs/odt-smoke
+    python examples/online_lamo.py --preset cpu --init-from runs/lamo-hopper-r1-s0
+    python examples/online_lamo.py --preset paper --env hopper --seed 0
+    python examples/online_lamo.py --resume runs/online-lamo-hopper-r1-s0      # continue a stopped run
+"""
+
+from __future__ import annotations
+
+import os
+
+# Before torch loads OpenMP: idle OpenMP threads sleep instead of spinning (see offline_lamo.py).
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+import json  # noqa: E402
+import math  # noqa: E402
+from dataclasses import dataclass, field  # noqa: E402
+from pathlib import Path  # noqa: E402
+from typing import Literal  # noqa: E402
+
+from torchrl_lamo._utils.runtime import cuda_present  # noqa: E402
+from torchrl_lamo.trainer.config import BaseConfig, UsageError, cli, parse_config  # noqa: E402
+
+
+@dataclass
+class Config(BaseConfig):
+    # where the offline policy comes from
+    init_from: str | None = field(default=None, metadata={
+        "help": "an offline LaMo run folder (examples/offline_lamo.py --out) to fine-tune; its model settings are "
+                "used (the flags below describe the model only when training offline here)"})
+    offline_steps: int = field(default=0, metadata={
+        "help": "ODT pre-training steps on the offline data before the online phase (0 with --init-from)"})
+    steps: int | None = field(default=None, metadata={
+        "help": "derived: offline steps + online updates (set --offline-steps, --online-env-steps, "
+                "--frames-per-rollout, --updates-per-rollout instead)"})
+    eval_every: int = field(default=2500, metadata={"help": "offline phase: evaluate every N steps (and at its end)"})
+    # model (when training offline here)
+    backbone: str = field(default="gpt2", metadata={"help": "LM backbone (offline_lamo.py's choices)"})
+    pretrained: bool = field(default=True, metadata={"help": "load the LM's pre-trained weights"})
+    n_layers: int | None = field(default=None, metadata={"help": "keep only the first N LM blocks"})
+    finetune: Literal["lora", "full", "frozen"] = field(default="lora", metadata={"help": "what of the LM trains"})
+    lora_rank: int = field(default=16, metadata={"help": "LoRA rank for each of Q, K, V"})
+    lora_alpha: float = field(default=32.0, metadata={"help": "LoRA alpha"})
+    lora_dropout: float = field(default=0.1, metadata={"help": "LoRA dropout"})
+    mlp_embedding: bool = field(default=True, metadata={"help": "residual-MLP embeddings and MLP head"})
+    adam_eps: float = field(default=1e-6, metadata={"help": "AdamW eps"})
+    # ODT's online phase
+    online_env_steps: int = field(default=200_000, metadata={"help": "online env steps to collect (all envs)"})
+    num_envs: int = field(default=1, metadata={"help": "envs stepped together by the collector (a SerialEnv)"})
+    frames_per_rollout: int = field(default=1000, metadata={
+        "help": "env steps per rollout (all envs); the envs reset at each rollout"})
+    updates_per_rollout: int = field(default=300, metadata={"help": "optimiser steps after each rollout (ODT: 300)"})
+    online_eval_every: int = field(default=10_000, metadata={
+        "help": "evaluate every N online env steps (a multiple of --frames-per-rollout) and at the end"})
+    online_target: float | None = field(default=None, metadata={
+        "help": "return target of the exploration rollouts (default: 2 x the highest evaluation target, ODT's)"})
+    online_max_episode_steps: int | None = field(default=None, metadata={
+        "help": "episode cap of the exploration envs (default: the task's horizon)"})
+    buffer_capacity: int = field(default=1000, metadata={"help": "trajectories in the replay buffer (ODT: 1000)"})
+    alpha_init: float = field(default=0.1, metadata={"help": "initial entropy temperature (ODT: 0.1)"})
+    alpha_lr: float = field(default=1e-4, metadata={"help": "Adam lr of the temperature (ODT: 1e-4)"})
+    eval_context_len: int | None = field(default=None, metadata={
+        "help": "K of the evaluation policy (default --context-len; ODT evaluates with 5)"})
+    # language term (optional; ODT has none)
+    lm_weight: float = field(default=0.0, metadata={"help": "lambda of LaMo's language loss (0: none)"})
+    lm_batch_size: int = field(default=2, metadata={"help": "token blocks per step"})
+    lm_block_len: int = field(default=1024, metadata={"help": "tokens per block"})
+    lm_source: Literal["auto", "wikitext", "python-docs", "pydoc"] = field(
+        default="auto", metadata={"help": "language corpus"})
+
+    def validate(self) -> None:
+        for name in ("online_env_steps", "num_envs", "frames_per_rollout", "updates_per_rollout",
+                     "online_eval_every", "buffer_capacity"):
+            if getattr(self, name) is None or int(getattr(self, name)) < 1:
+                raise UsageError(f"--{name.replace('_', '-')} {getattr(self, name)}: must be >= 1.")
+        if self.offline_steps is None or int(self.offline_steps) < 0:
+            raise UsageError(f"--offline-steps {self.offline_steps}: must be >= 0.")
+        f, n = int(self.frames_per_rollout), int(self.num_envs)
+        if f % n:
+            raise UsageError(f"--frames-per-rollout {f} does not split over --num-envs {n}; use a multiple of {n}.")
+        if int(self.online_env_steps) % f:
+            raise UsageError(f"--online-env-steps {self.online_env_steps}: a whole number of rollouts of "
+                             f"--frames-per-rollout {f} is collected; use a multiple of {f}.")
+        if int(self.online_eval_every) % f:
+            raise UsageError(f"--online-eval-every {self.online_eval_every}: evaluations fall between rollouts; "
+                             f"use a multiple of --frames-per-rollout {f}.")
+        derived = int(self.offline_steps) + int(self.online_env_steps) // f * int(self.updates_per_rollout)
+        if self.steps is not None and int(self.steps) != derived:
+            raise UsageError(f"--steps {self.steps}: the total is derived here ({derived} = --offline-steps + "
+                             "rollouts x --updates-per-rollout); set those instead and leave --steps out.")
+        self.steps = derived
+        if self.init_from and self.offline_steps:
+            raise UsageError("--init-from and --offline-steps: the offline phase is either the run folder's or "
+                             "trained here; pass one of them.")
+        super().validate()
+        for name in ("online_target",):
+            v = getattr(self, name)
+            if v is not None and not math.isfinite(v):
+                raise UsageError(f"--online-target {v}: must be a finite return.")
+        if self.alpha_init <= 0 or self.alpha_lr <= 0:
+            raise UsageError("--alpha-init and --alpha-lr must be > 0 (ODT: 0.1 and 1e-4).")
+        if self.lm_weight < 0:
+            raise UsageError(f"--lm-weight {self.lm_weight}: must be >= 0.")
+        for name in ("eval_context_len", "online_max_episode_steps", "n_layers"):
+            v = getattr(self, name)
+            if v is not None and v < 1:
+                raise UsageError(f"--{name.replace('_', '-')} {v}: must be >= 1 (or omitted).")
+        if self.init_from:
+            self._check_init_from()
+
+    def _check_init_from(self) -> None:
+        """The run folder is an offline LaMo run on this data (its actor's inputs were normalised
+        with this data's statistics: another dataset or ratio would feed it wrong observations)."""
+        path = Path(self.init_from)
+        results = path / "results.json"
+        if not path.is_dir() or not results.exists() or not (path / "checkpoint.safetensors").exists():
+            raise UsageError(f"--init-from {self.init_from}: not a finished or checkpointed run folder (needs "
+                             "results.json and checkpoint.safetensors); pass an --out folder of "
+                             "examples/offline_lamo.py.")
+        try:
+            res = json.loads(results.read_text())
+        except (OSError, ValueError) as err:
+            raise UsageError(f"--init-from {self.init_from}: {results} cannot be read ({err}).") from None
+        if res.get("algorithm") != "lamo":
+            raise UsageError(f"--init-from {self.init_from}: a run of {res.get('algorithm')!r}, not of "
+                             "examples/offline_lamo.py.")
+        run = res.get("config") or {}
+        for name in ("env", "ratio", "context_len"):
+            mine = getattr(self, name)
+            if run.get(name) != mine:
+                raise UsageError(f"--init-from {self.init_from}: that run has {name} {run.get(name)!r}, this one "
+                                 f"--{name.replace('_', '-')} {mine!r}; fine-tune on the data it was trained on "
+                                 f"(pass --{name.replace('_', '-')} {run.get(name)}).")
+        if (self.dataset or None) not in (None, run.get("dataset")):
+            raise UsageError(f"--init-from {self.init_from}: that run trained on --dataset {run.get('dataset')}, "
+                             f"not {self.dataset}.")
+        if run.get("seed") != self.seed:
+            raise UsageError(f"--init-from {self.init_from}: that run has seed {run.get('seed')} (its subsample of "
+                             f"the data), this one --seed {self.seed}; pass --seed {run.get('seed')}.")
+        self.dataset = run.get("dataset") or self.dataset
+        if run.get("generate_transitions") and not self.generate_transitions:
+            self.generate_transitions = run.get("generate_transitions")
+
+
+PRESETS = {
+    # ODT's settings (Zheng et al. 2022, and TorchRL's odt_config.yaml: K 20, evaluation K 5, batch 256,
+    # lr 1e-4, weight decay 5e-4, warm-up 10,000, clip 0.25, 10,000 pre-training steps, 300 updates per
+    # collected episode, 1,000 trajectories kept, alpha 0.1, 200K online steps, online target 2x) on the
+    # paper's LaMo model (GPT-2, LoRA rank 16). ODT's optimiser is LAMB; this uses AdamW.
+    "paper": dict(backbone="gpt2", pretrained=True, finetune="lora", context_len=20, eval_context_len=5,
+                  batch_size=256, lr=1e-4, weight_decay=5e-4, warmup_steps=10_000, grad_clip=0.25,
+                  offline_steps=10_000, eval_every=5000, online_env_steps=200_000, num_envs=1,
+                  frames_per_rollout=1000, updates_per_rollout=300, online_eval_every=10_000,
+                  buffer_capacity=1000, alpha_init=0.1, eval_episodes=10, targets="paper-ends", lm_weight=0.0),
+    # A few thousand online env steps in ~10 min on 2 CPU cores (offline_lamo.py's cpu model and data).
+    "cpu": dict(precision="fp32", backbone="smollm2-135m", pretrained=True, n_layers=2, finetune="lora",
+                context_len=10, batch_size=16, lr=3e-4, warmup_steps=50, offline_steps=200, eval_every=200,
+                online_env_steps=3000, num_envs=2, frames_per_rollout=500, updates_per_rollout=20,
+                online_eval_every=1000, buffer_capacity=1000, eval_episodes=3, targets="paper-ends",
+                lm_weight=0.0, generate_transitions=50_000, log_every=10),
+    # Seconds: a tiny random GPT-2, a few steps, short episodes (tests).
+    "smoke": dict(precision="fp32", backbone="gpt2-tiny", pretrained=False, finetune="lora", context_len=5,
+                  batch_size=8, warmup_steps=2, offline_steps=4, eval_every=4, online_env_steps=120, num_envs=2,
+                  frames_per_rollout=40, updates_per_rollout=2, online_eval_every=80, online_max_episode_steps=15,
+                  buffer_capacity=50, eval_episodes=2, targets="paper-ends", eval_max_steps=30, lm_weight=0.0,
+                  log_every=1),
+}
+
+
+def main(argv=None) -> dict:
+    cfg = parse_config(Config, PRESETS, argv, description=__doc__.split("\n")[0],
+                       default_preset=lambda: "paper" if cuda_present() else "cpu")
+    import torch
+    from torchrl.collectors import Collector
+    from torchrl.envs.utils import ExplorationType
+
+    from torchrl_lamo import LaMoActor, LaMoInferenceWrapper, make_probabilistic_actor
+    from torchrl_lamo.trainer.loop import GeneratorState
+    from torchrl_lamo.trainer.online import MaskedOnlineDTLoss, OnlineTrainer, TemperatureState, \
+        TrajectoryReplayBuffer
+    from torchrl_lamo.trainer.optim import make_optimizer, warmup_constant
+    from torchrl_lamo.trainer.session import OfflineSession
+
+    s = OfflineSession(cfg, "online-lamo", "Online LaMo (ODT)", out_prefix="online-lamo")
+    data, device, task = s.data, s.device, s.task
+    if task.is_atari or task.is_kitchen:
+        raise UsageError(f"--env {cfg.env}: online fine-tuning is for the continuous MuJoCo tasks (hopper, walker2d, "
+                         "halfcheetah, ...).")
+
+    # ---- the stochastic actor: from the run folder, or fresh for the offline phase here
+    actor, init_info = _stochastic_actor(cfg, data, task)
+    actor = actor.to(device)
+    params = actor.parameter_counts()
+    s.print(f"params: total {params['total']:,}, trainable {params['trainable']:,}")
+    policy = make_probabilistic_actor(actor, low=-1.0, high=1.0)  # writes "action_pred"
+    loss = MaskedOnlineDTLoss(policy, alpha_init=cfg.alpha_init, target_entropy=-float(data.act_dim))
+    alpha_opt = torch.optim.Adam([loss.log_alpha], lr=cfg.alpha_lr, betas=(0.9, 0.999))
+    corpus, lang_gen = _language_corpus(cfg), torch.Generator().manual_seed(cfg.seed + 7)
+
+    # ---- trajectory buffer: the offline trajectories first
+    buffer = TrajectoryReplayBuffer(cfg.buffer_capacity, context_len=cfg.context_len, batch_size=cfg.batch_size,
+                                    return_scale=data.return_scale, max_ep_len=data.max_ep_len,
+                                    generator=torch.Generator().manual_seed(cfg.seed + 1))
+    kept = buffer.add_offline(data.storage_data, data.episode_lengths, data.episode_returns)
+    s.print(f"replay buffer: {kept} offline trajectories of {data.num_trajectories} (capacity {cfg.buffer_capacity})")
+
+    # ---- exploration: a Collector over a SerialEnv, ODT's fixed online target
+    targets = s.targets
+    online_target = cfg.online_target if cfg.online_target is not None else 2.0 * max(targets)
+    explorer = LaMoInferenceWrapper(policy, context_len=cfg.context_len, target_return=online_target,
+                                    return_scale=data.return_scale, action_low=-1.0, action_high=1.0)
+    env = _online_env(task.env_id, cfg.num_envs, explorer, data, cfg.online_max_episode_steps or task.max_ep_len)
+    collector = Collector(env, explorer, frames_per_batch=cfg.frames_per_rollout, total_frames=-1,
+                          reset_at_each_iter=True, exploration_type=ExplorationType.RANDOM,
+                          auto_register_policy_transforms=False)  # the wrapper's env_transforms are all it needs
+    rollouts_total = cfg.online_env_steps // cfg.frames_per_rollout
+    online = _OnlineState()
+
+    optimizer = make_optimizer(actor.parameters(), cfg.lr, cfg.weight_decay, cfg.adam_eps)
+    scheduler = warmup_constant(optimizer, cfg.warmup_steps)
+    off = cfg.offline_steps
+    U = cfg.updates_per_rollout
+
+    def env_steps_at(step: int) -> int:
+        return min(max(0, math.ceil((step - off) / U)), rollouts_total) * cfg.frames_per_rollout
+
+    evaluator = s.evaluator(context_len=cfg.eval_context_len)
+    s._evaluator = evaluator  # closed by s.report()
+    trainer: OnlineTrainer | None = None
+
+    def evaluate(_round_index):
+        return evaluator.evaluate(policy, round_index=trainer.eval_round(trainer.state.step))
+
+    def header():
+        return s.header(params, {"init_from": init_info, **_phases(trainer, off, env_steps_at, online, buffer, cfg,
+                                                                   online_target, rollouts_total)})
+
+    trainer = OnlineTrainer(
+        offline_steps=off, online_eval_steps=cfg.online_eval_every // cfg.frames_per_rollout * U,
+        run=s.run, model=actor, optimizer=optimizer, scheduler=scheduler, evaluate=evaluate, header=header,
+        steps=cfg.steps, eval_every=cfg.eval_every, batch_size=cfg.batch_size, grad_clip=cfg.grad_clip,
+        checkpoint_every=cfg.checkpoint_every or cfg.eval_every, log_every=cfg.log_every, stop_after=cfg.stop_after,
+        logger=s.logger, dist=s.dist, run_path=s.run_path, autocast_dtype=s.autocast_dtype, device=device,
+        stateful={"sampler": data, "buffer": buffer, "temperature": TemperatureState(loss.log_alpha, alpha_opt),
+                  "online": online, "language_rng": GeneratorState(lang_gen)},
+        trainable_state=actor.trainable_state_dict, load_trainable_state=actor.load_trainable_state_dict,
+        resume=bool(cfg.resume), progress=cfg.progress, name=s.name)
+
+    try:
+        for step in trainer.steps():
+            if step >= off:
+                r = (step - off) // U
+                if (step - off) % U == 0:
+                    if online.rollouts != r:
+                        raise RuntimeError(f"rollout {r} expected at step {step}, the state has {online.rollouts}.")
+                    _collect(collector, env, actor, buffer, online, cfg, r)
+                batch = buffer.sample().to(device)
+            else:  # offline phase: ODT's pre-training on the offline segments
+                batch = data.sample().to(device)
+            with trainer.autocast():
+                out = loss(batch)
+                terms = {"loss_log_likelihood": out["loss_log_likelihood"], "loss_entropy": out["loss_entropy"]}
+                if corpus is not None and cfg.lm_weight > 0:
+                    ids = corpus.sample(cfg.lm_batch_size, lang_gen).to(device)
+                    terms["loss_language"] = cfg.lm_weight * actor.backbone.language_loss(ids)
+            # The temperature's own step (ODT: Adam, outside the policy's gradient clipping).
+            alpha_opt.zero_grad(set_to_none=True)
+            out["loss_alpha"].backward()
+            alpha_opt.step()
+            trainer.update({**terms, "entropy": out["entropy"], "alpha": out["alpha"]})
+    finally:
+        collector.shutdown()
+    return s.report(trainer.finish())
+
+
+class _OnlineState:
+    """Counters of the online phase, checkpointed with the run."""
+
+    def __init__(self):
+        self.rollouts, self.env_steps, self.collect_time_s = 0, 0, 0.0
+        self.episode_returns: list[float] = []  # finished exploration episodes, in order
+        self.rollout_log: list[dict] = []
+
+    def state_dict(self) -> dict:
+        return {"rollouts": self.rollouts, "env_steps": self.env_steps, "collect_time_s": self.collect_time_s,
+                "episode_returns": list(self.episode_returns), "rollout_log_json": json.dumps(self.rollout_log)}
+
+    def load_state_dict(self, sd: dict) -> None:
+        self.rollouts, self.env_steps = int(sd["rollouts"]), int(sd["env_steps"])
+        self.collect_time_s = float(sd["collect_time_s"])
+        self.episode_returns = [float(x) for x in sd["episode_returns"]]
+        self.rollout_log = json.loads(sd["rollout_log_json"])
+
+
+def _rollout_seed(seed: int, rollout: int) -> int:
+    # Disjoint from the evaluation episodes' seeds (1e6 x (seed + 1) + ...): 5e8 + ...
+    return 500_000_000 + 1_000_000 * int(seed) + 1000 * int(rollout)
+
+
+def _collect(collector, env, actor, buffer, online, cfg, r: int) -> None:
+    """Rollout ``r``: the envs seeded from (seed, r) and reset, ``frames_per_rollout`` env steps of
+    the exploring policy, every trajectory into the buffer. Nothing crosses a rollout boundary but
+    the weights and the RNG states, so a checkpoint between rollouts resumes exactly."""
+    import time
+
+    import torch
+
+    from torchrl_lamo.trainer.online import split_rollout
+
+    t0 = time.perf_counter()
+    env.set_seed(_rollout_seed(cfg.seed, r))
+    was_training = actor.training
+    actor.eval()  # no dropout while acting (ODT acts in eval mode)
+    try:
+        with torch.no_grad():
+            batch = next(collector.iterator())
+    finally:
+        actor.train(was_training)
+    pieces = split_rollout(batch.cpu())
+    finished = []
+    for p in pieces:
+        buffer.add_online(p["observation"], p["action"], p["reward"], p["timestep"])
+        if p["done"]:
+            finished.append(float(p["reward"].double().sum()))
+    dt = time.perf_counter() - t0
+    online.rollouts += 1
+    online.env_steps += int(batch.numel())
+    online.collect_time_s += dt
+    online.episode_returns.extend(finished)
+    online.rollout_log.append({"rollout": r, "env_steps": online.env_steps, "trajectories": len(pieces),
+                               "finished_episodes": len(finished),
+                               "mean_finished_return": sum(finished) / len(finished) if finished else None,
+                               "wall_s": dt})
+
+
+def _online_env(env_id: str, n: int, policy, data, max_steps: int):
+    from functools import partial
+
+    from torchrl.envs import SerialEnv, TransformedEnv
+
+    base = SerialEnv(n, [partial(_sub_env, env_id)] * n)
+    return TransformedEnv(base, policy.env_transforms(obs_loc=data.obs_loc, obs_scale=data.obs_scale,
+                                                      max_steps=max_steps, double_to_float=False))
+
+
+def _sub_env(env_id: str):
+    from torchrl.envs import DoubleToFloat, GymWrapper, TransformedEnv
+
+    from torchrl_lamo.envs.atari import make_gym_env
+
+    return TransformedEnv(GymWrapper(make_gym_env(env_id)), DoubleToFloat())
+
+
+def _stochastic_actor(cfg: Config, data, task):
+    """A stochastic LaMo actor: the run folder's weights with a fresh log-std head (``--init-from``),
+    or a fresh one on the model flags."""
+    import dataclasses
+
+    from torchrl_lamo import LaMoActor, LaMoConfig
+    from torchrl_lamo.modules.actor import _config_from_run, _read_run
+
+    if cfg.init_from:
+        try:
+            run_cfg, weights = _read_run(Path(cfg.init_from))
+            lcfg = dataclasses.replace(_config_from_run(Path(cfg.init_from), run_cfg, weights), stochastic=True)
+        except (OSError, ValueError) as err:
+            raise UsageError(f"--init-from {cfg.init_from}: {err}") from None
+        if (lcfg.obs_dim, lcfg.act_dim) != (data.obs_dim, data.act_dim):
+            raise UsageError(f"--init-from {cfg.init_from}: its actor has obs/act dims {lcfg.obs_dim}/{lcfg.act_dim}, "
+                             f"the data {data.obs_dim}/{data.act_dim}.")
+        actor = LaMoActor(lcfg)
+        missing, unexpected = actor.load_state_dict(weights, strict=False)
+        trainable = {n for n, p in actor.named_parameters() if p.requires_grad}
+        new = sorted(n for n in trainable - set(weights))
+        if unexpected or any(not n.startswith("action_log_std.") for n in new):
+            raise UsageError(f"--init-from {cfg.init_from}: its checkpoint does not fit a LaMo actor of its own "
+                             f"config (unexpected {sorted(unexpected)[:3]}, missing {new[:3]}).")
+        info = {"run": str(Path(cfg.init_from).resolve()), "actor_config": lcfg.to_dict(), "new_parameters": new}
+        return actor, info
+    lcfg = LaMoConfig(obs_dim=data.obs_dim, act_dim=data.act_dim, backbone=cfg.backbone, pretrained=cfg.pretrained,
+                      n_layers=cfg.n_layers, finetune=cfg.finetune, lora_rank=cfg.lora_rank, lora_alpha=cfg.lora_alpha,
+                      lora_dropout=cfg.lora_dropout, mlp_embedding=cfg.mlp_embedding, max_ep_len=task.max_ep_len,
+                      seed=cfg.seed, stochastic=True)
+    return LaMoActor(lcfg), None
+
+
+def _language_corpus(cfg: Config):
+    if cfg.lm_weight == 0:
+        return None
+    from torchrl_lamo import load_tokenizer
+    from torchrl_lamo.datasets import LanguageCorpus
+
+    try:
+        tokenizer = load_tokenizer(cfg.backbone)
+    except ValueError as err:
+        raise UsageError(f"--lm-weight {cfg.lm_weight} needs the backbone's tokenizer: {err}") from None
+    return LanguageCorpus(tokenizer, source=cfg.lm_source, block_len=cfg.lm_block_len)
+
+
+def _phases(trainer, off, env_steps_at, online, buffer, cfg, online_target, rollouts_total) -> dict:
+    """results.json's ``offline`` and ``online`` sections from the evaluation rows."""
+    evals = trainer.state.evals if trainer is not None else []
+    by_step: dict[int, list] = {}
+    for e in evals:
+        by_step.setdefault(e["step"], []).append(e)
+
+    def summary(rows):
+        best = max(rows, key=lambda r: r["normalized_score"])
+        return {"score": best["normalized_score"], "best_target": best["target_return"],
+                "mean_return": best["mean_return"],
+                "per_target": {f"{r['target_return']:g}": r["normalized_score"] for r in rows}}
+
+    offline = {"steps": off, "source": "init-from" if cfg.init_from else ("trained here" if off else "none"),
+               "score": None}
+    if off in by_step:
+        offline.update(summary(by_step[off]))
+    curve = [{"step": st, "online_env_steps": env_steps_at(st), **summary(rows)}
+             for st, rows in sorted(by_step.items()) if st >= off]
+    coll = online.collect_time_s
+    return {
+        "offline": offline,
+        "online": {
+            "env_steps": online.env_steps, "total_env_steps": cfg.online_env_steps, "rollouts": online.rollouts,
+            "total_rollouts": rollouts_total, "num_envs": cfg.num_envs, "frames_per_rollout": cfg.frames_per_rollout,
+            "updates_per_rollout": cfg.updates_per_rollout, "target_return": online_target,
+            "env_steps_per_s": online.env_steps / coll if coll > 0 else None, "collect_time_s": coll,
+            "buffer_trajectories": len(buffer), "online_trajectories_added": buffer.online_added,
+            "episode_returns": online.episode_returns, "scores": curve,
+            "final_score": curve[-1]["score"] if curve and curve[-1]["online_env_steps"] == cfg.online_env_steps
+            else None,
+            "rollout_log": online.rollout_log,
+        },
+    }
+
+
+if __name__ == "__main__":
+    cli(main)
