@@ -172,7 +172,8 @@ def _run(grid, engine, engine_kw, cells, pending, status, result, sweep_id, t0, 
             result["cells"] = _cell_records(grid, cells, status, sweep_id)
             result["counts"] = {s: sum(v == s for v in status.values()) for s in sorted(set(status.values()))}
             # A diverged cell is listed among its group's excluded seeds, never averaged.
-            result["table"] = table_rows(r for r in result["cells"] if r["finished"] or r["status"] == "diverged")
+            result["table"] = table_rows({**r, "score": None} if r["status"] == "diverged" else r
+                                         for r in result["cells"] if r["finished"] or r["status"] == "diverged")
             result["wall_s"] = time.perf_counter() - t0
             atomic_write_json(summary_json, result)
 
