@@ -28,6 +28,7 @@ setup(
         "tqdm",
         "matplotlib",
         "numpy",
+        "rliable>=1.2", "statsmodels", "pandas<3",  # score tables' statistics; rliable's arch<8 breaks on pandas 3
     ],
     extras_require={
         # ray[tune] and submitit so that CI runs tests/test_sweep.py through every engine.

@@ -197,7 +197,7 @@ def _run_record(cell: dict) -> dict:
     if cell.get("finished"):
         rec.update({k: cell.get(k) for k in ("score", "score_detail", "train_wall_time_s", "train_steps",
                                              "script_wall_time_s", "params", "backbone", "n_evals", "source",
-                                             "versions", "hardware")})
+                                             "versions", "hardware", "capped")})
     return rec
 
 
@@ -208,44 +208,113 @@ def cells(runs: list[dict], paper_ratio: dict | None = None) -> list[dict]:
     50k-transition dataset holds as many transitions as 1% of D4RL's 1M)."""
     from torchrl_lamo.sweep import table_rows
 
+    from torchrl_lamo.sweep.table import finite_score
+
     paper_ratio = paper_ratio or {}
     out = []
     for row in table_rows(runs, key="algo"):
         pr = float(paper_ratio.get(row["ratio"], row["ratio"]))
         paper = PAPER.get((row["task"], pr), {}).get(ALGOS[row["algo"]]["paper"])
-        out.append({**row, "paper_ratio": pr, "paper": paper, "paper_column": ALGOS[row["algo"]]["paper"]})
+        # episodes the evaluation step cap cut, among those behind the averaged scores
+        caps = [r.get("capped") or {} for r in runs if (r["algo"], r["task"], float(r["ratio"])) ==
+                (row["algo"], row["task"], row["ratio"]) and finite_score(r) is not None]
+        capped = {"episodes": sum(c.get("episodes", 0) for c in caps), "of": sum(c.get("of", 0) for c in caps),
+                  "cap": next((c["cap"] for c in caps if c.get("episodes")), None),
+                  "inferred": any(c.get("inferred") for c in caps)}
+        out.append({**row, "paper_ratio": pr, "paper": paper, "paper_column": ALGOS[row["algo"]]["paper"],
+                    "capped": capped})
     return out
 
 
-def comparisons(cells_: list[dict], reference: str = "lamo") -> list[dict]:
-    """Per (task, ratio): ``reference`` minus each other algorithm, with a 95% bootstrap interval
-    (paired by seed; :func:`torchrl_lamo.sweep.table.bootstrap_difference`) and a plain verdict."""
-    from torchrl_lamo.sweep.table import bootstrap_difference, permutation_test
+BOOTSTRAP = dict(reps=5_000, improvement_reps=2_000, level=0.95, seed=0, gamma=100.0)
+
+
+def _label(algo: str) -> str:
+    return ALGOS[algo]["label"]
+
+
+def statistics(cells_: list[dict], reference: str = "lamo", *, reps: int = BOOTSTRAP["reps"],
+               improvement_reps: int = BOOTSTRAP["improvement_reps"], seed: int = BOOTSTRAP["seed"],
+               level: float = BOOTSTRAP["level"], gamma: float = BOOTSTRAP["gamma"]) -> dict:
+    """rliable's aggregates (IQM, mean, median, optimality gap) with stratified bootstrap intervals
+    per (task, ratio) and over all of them, and ``reference``'s probability of improvement over
+    each method in each scope (:mod:`torchrl_lamo.sweep.table`). Only finite scores enter
+    (:func:`torchrl_lamo.sweep.table.table_rows` already dropped the others); a method with fewer
+    than 2 runs in a scope gets no interval. Over all tasks a method's runs are the seeds it
+    holds a finite score for on every task (the matrix is runs x tasks)."""
+    from torchrl_lamo.sweep.table import aggregate_intervals, improvement_probability
+
+    groups = sorted({(c["task"], c["ratio"]) for c in cells_})
+    by = {(c["task"], c["ratio"], c["algo"]): c for c in cells_ if c["n_seeds"]}
+    algos = [a for a in ALGOS if any(k[2] == a for k in by)]
+    scopes = [(f"{t} r={r:g}", [(t, r)]) for t, r in groups]
+    if len(groups) > 1:
+        scopes.append(("all tasks", groups))
+    out_scopes, improvement = [], []
+    for name, gs in scopes:
+        mats, left = {}, {}
+        for a in algos:
+            if not all((t, r, a) in by for t, r in gs):
+                continue
+            per = [dict(zip(by[(t, r, a)]["seeds"], by[(t, r, a)]["scores"])) for t, r in gs]
+            common = sorted(set.intersection(*(set(p) for p in per)))
+            left[a] = sorted(set().union(*(set(p) for p in per)) - set(common))
+            if len(common) >= 2:
+                mats[a] = [[p[sd] for p in per] for sd in common]
+        agg = aggregate_intervals(mats, reps=reps, level=level, seed=seed, gamma=gamma) if mats else {}
+        out_scopes.append({"scope": name, "tasks": [list(g) for g in gs], "aggregates": agg,
+                           "n_runs": {a: len(m) for a, m in mats.items()},
+                           "seeds_left_out": {a: v for a, v in left.items() if v}})
+        if reference in mats:
+            for a in mats:
+                if a != reference:
+                    improvement.append({"scope": name, "reference": reference, "other": a,
+                                        **improvement_probability(mats[reference], mats[a], reps=improvement_reps,
+                                                                  level=level, seed=seed)})
+    return {"bootstrap": {"library": "rliable", "method": "percentile, stratified over runs within each task",
+                          "reps": reps, "improvement_reps": improvement_reps, "level": level, "seed": seed,
+                          "optimality_gap_threshold": gamma},
+            "scopes": out_scopes, "improvement": improvement}
+
+
+def comparisons(cells_: list[dict], reference: str = "lamo", improvement: list[dict] | None = None) -> list[dict]:
+    """Per (task, ratio): ``reference`` minus each other algorithm, with an exact paired
+    permutation test (:func:`torchrl_lamo.sweep.table.paired_permutation_test`, on the seeds both
+    hold), Holm-corrected over the table's whole family of these comparisons, beside the
+    probability of improvement of ``improvement`` (from :func:`statistics`), and a plain verdict."""
+    from torchrl_lamo.sweep.table import holm, paired_permutation_test
 
     out = []
     by = {(c["task"], c["ratio"], c["algo"]): c for c in cells_}
+    poi = {(i["scope"], i["other"]): i for i in improvement or []}
     for (task, ratio, algo), c in sorted(by.items()):
         ref = by.get((task, ratio, reference))
         if algo == reference or ref is None:
             continue
         a, b = dict(zip(ref["seeds"], ref["scores"])), dict(zip(c["seeds"], c["scores"]))
-        rec = {"task": task, "ratio": ratio, "reference": reference, "other": algo, "n_ref": len(a), "n_other": len(b)}
-        name, other = ALGOS[reference]["label"].replace(" (ours)", ""), ALGOS[algo]["label"]
-        if min(len(a), len(b)) < 2:
-            rec.update(diff=ref["mean"] - c["mean"], low=None, high=None,
-                       verdict=f"{name} vs {other}: one seed, no interval.")
-        else:
-            rec.update(bootstrap_difference(a, b))
-            perm = permutation_test(a, b)
-            rec.update(p_permutation=perm["p"], p_permutation_min=perm["p_min"], permutation_exact=perm["exact"])
-            lo, hi, d = rec["low"], rec["high"], rec["diff"]
-            span = f"{d:+.1f} [{lo:+.1f}, {hi:+.1f}]"
-            rec["verdict"] = (f"{name} beats {other} beyond the 95% interval ({span})." if lo > 0 else
-                              f"{other} beats {name} beyond the 95% interval ({span})." if hi < 0 else
-                              f"{name} and {other} are not separated at this budget ({span} contains 0).")
-            rec["verdict"] += (f" Permutation test p = {perm['p']:.3f} ({'paired, ' if perm['paired'] else ''}"
-                               f"{len(a)} vs {len(b)} seeds: the smallest p possible is {perm['p_min']:.3f}).")
+        rec = {"task": task, "ratio": ratio, "reference": reference, "other": algo, "n_ref": len(a), "n_other": len(b),
+               **paired_permutation_test(a, b)}
+        if (i := poi.get((f"{task} r={ratio:g}", algo))) is not None:
+            rec.update(improvement=i["value"], improvement_low=i["low"], improvement_high=i["high"])
         out.append(rec)
+    adjusted = holm([r["p"] for r in out])
+    family = sum(p is not None for p in adjusted)
+    for rec, q in zip(out, adjusted):
+        rec.update(p_holm=q, holm_family=family)
+        name, other = _label(reference).replace(" (ours)", ""), _label(rec["other"])
+        if q is None:
+            rec["verdict"] = f"{name} vs {other}: fewer than 2 paired seeds, no test."
+            continue
+        d = rec["diff"]
+        head = (f"{name} beats {other}" if q < 0.05 and d > 0 else f"{other} beats {name}" if q < 0.05 else
+                f"{name} and {other} are not separated")
+        pi = (f"; P({name} > {other}) = {rec['improvement']:.2f} [{rec['improvement_low']:.2f}, "
+              f"{rec['improvement_high']:.2f}]" if "improvement" in rec else "")
+        rec["verdict"] = (f"{head}: mean difference {d:+.1f} over {rec['n_pairs']} paired seeds, exact permutation "
+                          f"p = {rec['p']:.3f} (floor {rec['p_min']:.3f}), Holm-adjusted over {family} comparisons "
+                          f"p = {q:.3f}{pi}."
+                          + (f" Seeds without a pair left out: {', '.join(map(str, rec['unpaired_seeds']))}."
+                             if rec["unpaired_seeds"] else ""))
     return out
 
 
@@ -290,19 +359,27 @@ def write_markdown(result: dict, path: Path) -> None:
         "| task | ratio | algorithm | ours (mean +/- std) | seeds | paper |",
         "|---|---|---|---|---|---|",
     ]
+    any_capped = False
     for c in result["cells"]:
         paper = f"{c['paper']:.1f} ({c['paper_column']}" + (
             f", ratio {c['paper_ratio']:g})" if c["paper_ratio"] != c["ratio"] else ")") if c["paper"] is not None else "-"
-        lines.append(f"| {c['task']} | {c['ratio']:g} | {ALGOS[c['algo']]['label']} | {c['mean']:.1f} +/- "
-                     f"{c['std']:.1f} | {c['n_seeds']} | {paper} |")
-    comps = result.get("comparisons") or []
-    if comps:
-        lines += ["", "LaMo minus each method, per cell: the difference of the means and its 95% bootstrap interval "
-                  "(seeds resampled, paired by seed; 10,000 resamples, seed 0), and a two-sided permutation test "
-                  "(exact: every sign flip of the paired differences). With 3-5 seeds the bootstrap interval is "
-                  "too narrow (it ignores that so few seeds were drawn): read it with the p value, whose floor "
-                  "the seed count sets.", ""]
-        lines += [f"- {c['task']} ratio {c['ratio']:g}: {c['verdict']}" for c in comps]
+        cap = c.get("capped") or {}
+        mark = ""
+        if cap.get("episodes"):
+            any_capped = True
+            mark = f" (capped: {cap['episodes']} of {cap['of']} episodes cut at {cap['cap']} steps)"
+        score = "no finite score" if c["mean"] is None else f"{c['mean']:.1f} +/- {c['std']:.1f}"
+        seeds = f"{c['n_seeds']}" + (f" (excluded, no finite score: seed {', '.join(map(str, c['excluded']))})"
+                                     if c.get("excluded") else "")
+        lines.append(f"| {c['task']} | {c['ratio']:g} | {ALGOS[c['algo']]['label']} | {score}{mark} | "
+                     f"{seeds} | {paper} |")
+    if any_capped:
+        lines += ["", "A score marked capped averages episodes the evaluation's step cap cut before the game ended: "
+                  "those returns are of unfinished games, not game scores."
+                  + (" (Runs recorded before episodes carried `truncated`: an episode is counted capped when it "
+                     "lasted exactly the cap, below the task's own horizon.)"
+                     if any((c.get("capped") or {}).get("inferred") for c in result["cells"]) else "")]
+    lines += _statistics_markdown(result)
     missing = [r for r in result["runs"] if not str(r["status"]).startswith("done")]
     if missing:
         lines += ["", "Runs without a score:", ""]
@@ -319,7 +396,68 @@ def write_markdown(result: dict, path: Path) -> None:
                          f"{(r.get('train_wall_time_s') or 0):.0f} | {(r.get('script_wall_time_s') or 0):.0f} | "
                          f"{r.get('train_steps')} |")
     lines.append("")
-    path.write_text("\n".join(lines))
+    from torchrl_lamo._utils.io import atomic_write_bytes
+
+    atomic_write_bytes(path, "\n".join(lines).encode())
+
+
+def _ci(d: dict, fmt: str = ".1f") -> str:
+    return f"{d['value']:{fmt}} [{d['low']:{fmt}}, {d['high']:{fmt}}]"
+
+
+def _statistics_markdown(result: dict) -> list[str]:
+    st = result.get("statistics") or {}
+    comps = result.get("comparisons") or []
+    if not st.get("scopes") and not comps:
+        return []
+    b = st.get("bootstrap") or {}
+    prefix = Path(result["out_prefix"]).name
+    plots = [p for p in result.get("plots") or [] if p != f"{prefix}.png"]
+    lines = ["", "## Aggregates (rliable)", "",
+             f"Interquartile mean (IQM), mean, median and optimality gap (below {b.get('optimality_gap_threshold', 100):g}, "
+             "the expert's normalised score; lower is better) of the normalised scores, each with its "
+             f"{100 * b.get('level', 0.95):g}% stratified bootstrap interval (rliable: runs resampled within each task, "
+             f"percentile, {b.get('reps', 0):,} resamples, numpy seed {b.get('seed')}). Per task the matrix is one "
+             "column of runs (so rliable's median, the median of the per-task means, is the mean there); over all "
+             "tasks a method's runs are the seeds with a finite score on every task. "
+             "With 6 runs a task these intervals are wide and the percentile bootstrap under-covers: read them "
+             "with the tests below." + (f" Plots: {', '.join(f'`{p}`' for p in plots)}." if plots else ""), "",
+             "| scope | algorithm | runs | IQM | mean | median | optimality gap |", "|---|---|---|---|---|---|---|"]
+    for sc in st.get("scopes") or []:
+        for algo, agg in sc["aggregates"].items():
+            lines.append(f"| {sc['scope']} | {_label(algo)} | {sc['n_runs'][algo]} | {_ci(agg['iqm'])} | "
+                         f"{_ci(agg['mean'])} | {_ci(agg['median'])} | {_ci(agg['optimality_gap'])} |")
+        if sc.get("seeds_left_out"):
+            lines.append(f"| {sc['scope']} | (seeds left out: " + "; ".join(
+                f"{_label(a)} {', '.join(map(str, v))}" for a, v in sc["seeds_left_out"].items()) + ") | | | | | |")
+    if comps:
+        family = comps[0].get("holm_family") or 0
+        floor = min((c["p_min"] for c in comps if c.get("p_min") is not None), default=None)
+        lines += ["", "## LaMo against each method", "",
+                  "P(LaMo > X): rliable's probability of improvement (the chance that a run of LaMo scores above a "
+                  "run of X on the task, Mann-Whitney), with its stratified independent bootstrap interval "
+                  f"({b.get('improvement_reps', 0):,} resamples, seed {b.get('seed')}). The test: exact two-sided "
+                  "paired permutation test of the mean difference on the seeds both hold (`scipy.stats.permutation_test`, "
+                  "permutation_type='samples': every sign flip of the per-seed differences), then Holm's correction "
+                  f"(statsmodels) over the table's family of {family} comparisons."
+                  + (f" With {comps[0]['n_pairs']} paired seeds the smallest possible p is {floor:.3f}, so the smallest "
+                     f"possible Holm-adjusted p is {min(1.0, family * floor):.3f}: "
+                     + ("no comparison in this table can reach 0.05 after the correction, whatever the scores; "
+                        "a separation needs more seeds or a smaller family."
+                        if family * floor >= 0.05 else "a separation is possible.")
+                     if floor is not None and family else ""), "",
+                  "| scope | X | P(LaMo > X) | LaMo - X (mean) | paired seeds | p | p (Holm) |", "|---|---|---|---|---|---|---|"]
+        for c in comps:
+            pi = (f"{c['improvement']:.2f} [{c['improvement_low']:.2f}, {c['improvement_high']:.2f}]"
+                  if "improvement" in c else "-")
+            fmt = lambda v, f: "-" if v is None else f"{v:{f}}"  # noqa: E731
+            lines.append(f"| {c['task']} r={c['ratio']:g} | {_label(c['other'])} | {pi} | {fmt(c['diff'], '+.1f')} | "
+                         f"{c['n_pairs']} | {fmt(c['p'], '.3f')} | {fmt(c['p_holm'], '.3f')} |")
+        over = [i for i in st.get("improvement") or [] if i["scope"] == "all tasks"]
+        for i in over:
+            lines.append(f"| all tasks | {_label(i['other'])} | {_ci(i, '.2f')} | | | | |")
+        lines += [""] + [f"- {c['task']} ratio {c['ratio']:g}: {c['verdict']}" for c in comps]
+    return lines
 
 
 def plot(result: dict, path: Path) -> None:
@@ -328,7 +466,7 @@ def plot(result: dict, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    cs = result["cells"]
+    cs = [c for c in result["cells"] if c["n_seeds"]]  # a cell with no finite score has no bar
     groups = sorted({(c["task"], c["ratio"]) for c in cs})
     algos = [a for a in ALGOS if any(c["algo"] == a for c in cs)]
     fig, ax = plt.subplots(figsize=(max(5, 2.2 * len(groups) * max(1, len(algos)) / 2), 4.8))
@@ -359,8 +497,88 @@ def plot(result: dict, path: Path) -> None:
     # below the axes: inside, it covered the tallest bars and the paper's marks
     ax.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.22), ncol=3, frameon=False)
     fig.tight_layout()
-    fig.savefig(path, dpi=120, bbox_inches="tight")  # the legend sits below the axes
+    _save(fig, path)  # the legend sits below the axes
     plt.close(fig)
+
+
+def _save(fig, path: Path) -> None:
+    """``savefig`` to a temporary file beside ``path``, then rename: never a half-written PNG."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    fig.savefig(tmp, dpi=120, bbox_inches="tight", format="png")
+    os.replace(tmp, path)
+
+
+def plot_statistics(result: dict, prefix: Path) -> list[str]:
+    """rliable's interval plot of the aggregates (one row of panels per scope) and its
+    probability-of-improvement plot (LaMo over each method, per scope): ``<prefix>_aggregates.png``
+    and ``<prefix>_improvement.png``; returns the names written."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+    from rliable import plot_utils
+
+    st = result.get("statistics") or {}
+    names = {"iqm": "IQM", "mean": "Mean", "median": "Median", "optimality_gap": "Optimality gap"}
+    written = []
+    scopes = [sc for sc in st.get("scopes") or [] if sc["aggregates"]]
+    if scopes:
+        path = prefix.with_name(prefix.name + "_aggregates.png")
+        parts = []
+        for sc in scopes:
+            algos = [a for a in ALGOS if a in sc["aggregates"]][::-1]  # rliable draws the first at the bottom
+            labels = [_label(a) for a in algos]
+            point = {_label(a): np.array([sc["aggregates"][a][k]["value"] for k in names]) for a in algos}
+            inter = {_label(a): np.array([[sc["aggregates"][a][k]["low"] for k in names],
+                                          [sc["aggregates"][a][k]["high"] for k in names]]) for a in algos}
+            fig, _ = plot_utils.plot_interval_estimates(point, inter, metric_names=list(names.values()),
+                                                        algorithms=labels, xlabel="normalised score",
+                                                        xlabel_y_coordinate=-0.35 if len(algos) < 5 else -0.12)
+            fig.suptitle(f"{sc['scope']}: aggregates with {100 * st['bootstrap']['level']:g}% stratified bootstrap "
+                         f"intervals (rliable, {st['bootstrap']['reps']:,} resamples, seed {st['bootstrap']['seed']})",
+                         y=1.08, fontsize=12)
+            parts.append(fig)
+        # one file: the scopes' figures stacked (each is rliable's own layout)
+        import io
+
+        images = []
+        for fig in parts:
+            buf = io.BytesIO()
+            fig.savefig(buf, dpi=100, bbox_inches="tight", format="png")
+            plt.close(fig)
+            buf.seek(0)
+            images.append(plt.imread(buf))
+        width = max(im.shape[1] for im in images)
+        stacked = np.concatenate([np.pad(im, ((0, 0), (0, width - im.shape[1]), (0, 0)), constant_values=1.0)
+                                  for im in images], 0)
+        tmp = path.with_name(f".{path.name}.tmp")
+        plt.imsave(tmp, stacked, format="png")
+        os.replace(tmp, path)
+        written.append(path.name)
+    imp = st.get("improvement") or []
+    if imp:
+        path = prefix.with_name(prefix.name + "_improvement.png")
+        scope_names = list(dict.fromkeys(i["scope"] for i in imp))
+        fig, axes = plt.subplots(1, len(scope_names), figsize=(4.6 * len(scope_names), 0.5 * max(
+            sum(i["scope"] == n for i in imp) for n in scope_names) + 1.6), squeeze=False)
+        for ax, name in zip(axes[0], scope_names):
+            rows = [i for i in imp if i["scope"] == name]
+            est = {f"{_label(i['reference']).replace(' (ours)', '')};{_label(i['other'])}": i["value"] for i in rows}
+            ci = {f"{_label(i['reference']).replace(' (ours)', '')};{_label(i['other'])}": (i["low"], i["high"])
+                  for i in rows}
+            plot_utils.plot_probability_of_improvement(est, ci, pair_separator=";", ax=ax, xticks=[0, 0.5, 1],
+                                                       ticklabelsize="medium", labelsize="medium")
+            ax.axvline(0.5, color="grey", lw=0.8, ls="--")
+            ax.set_title(name, fontsize=11, pad=24)  # above rliable's "Algorithm X / Y" column heads
+        fig.suptitle(f"probability of improvement P(X > Y), {100 * st['bootstrap']['level']:g}% stratified bootstrap "
+                     f"intervals ({st['bootstrap']['improvement_reps']:,} resamples, seed {st['bootstrap']['seed']})",
+                     fontsize=10, y=1.06)
+        fig.tight_layout()
+        _save(fig, path)
+        plt.close(fig)
+        written.append(path.name)
+    return written
 
 
 def main(argv=None) -> dict:
@@ -386,6 +604,11 @@ def main(argv=None) -> dict:
                         "writes a small stand-in over a dataset someone else is generating)")
     p.add_argument("--wait-data", type=float, default=0, help="seconds to wait for a missing dataset")
     p.add_argument("--note", default="", help="a line for the .md header (e.g. the grid file and its budget)")
+    p.add_argument("--bootstrap-reps", type=int, default=BOOTSTRAP["reps"],
+                   help="resamples of rliable's stratified bootstrap of the aggregates (IQM, mean, median, gap)")
+    p.add_argument("--improvement-reps", type=int, default=BOOTSTRAP["improvement_reps"],
+                   help="resamples of the probability-of-improvement intervals")
+    p.add_argument("--bootstrap-seed", type=int, default=BOOTSTRAP["seed"], help="seed of every bootstrap (recorded)")
     p.add_argument("--dry-run", action="store_true", help="print the commands only; write nothing")
     p.add_argument("--collect", action="store_true",
                    help="start no run: rebuild the .json/.md/.png from the finished runs in --runs-dir")
@@ -396,6 +619,10 @@ def main(argv=None) -> dict:
     p.add_argument("--address", default=None, help="ray: attach to a running Ray head (auto or host:6379)")
     p.add_argument("--num-cpus", type=int, default=None, help="ray: CPUs of a local Ray instance")
     args = p.parse_args(argv)
+    for flag in ("bootstrap_reps", "improvement_reps"):
+        if getattr(args, flag) < 100:
+            p.error(f"--{flag.replace('_', '-')} {getattr(args, flag)}: use at least 100 resamples "
+                    f"(default {BOOTSTRAP['reps' if flag == 'bootstrap_reps' else 'improvement_reps']})")
 
     from torchrl_lamo.sweep import Grid, load_grid, run_sweep
 
@@ -457,19 +684,27 @@ def main(argv=None) -> dict:
     result["runs"] = [_run_record(c) for c in sweep["cells"]]
     result["sweep"] = {k: sweep.get(k) for k in ("sweep_id", "engine", "wall_s", "counts")}
     result["cells"] = cells(result["runs"], paper_ratio)
-    result["comparisons"] = comparisons(result["cells"])
     if args.dry_run:  # commands only (the sweep printed them): the committed results stay as they are
+        result["comparisons"] = comparisons(result["cells"])
         return result
+    result["statistics"] = statistics(result["cells"], reps=args.bootstrap_reps,
+                                      improvement_reps=args.improvement_reps, seed=args.bootstrap_seed)
+    result["comparisons"] = comparisons(result["cells"], improvement=result["statistics"]["improvement"])
     result["loadavg_end"] = list(os.getloadavg())
     result["wall_s"] = time.perf_counter() - t_start
+    pngs = []
+    prefix.parent.mkdir(parents=True, exist_ok=True)
+    if any(c["n_seeds"] for c in result["cells"]):
+        plot(result, prefix.with_suffix(".png"))
+        pngs.append(prefix.with_suffix(".png").name)
+        pngs += plot_statistics(result, prefix)
+    result["plots"] = pngs
     C.write_json(prefix.with_suffix(".json"), result)
     write_markdown(result, prefix.with_suffix(".md"))
-    if result["cells"]:
-        plot(result, prefix.with_suffix(".png"))
-    print(f"[scores] wrote {prefix.with_suffix('.json')}, .md" + (", .png" if result["cells"] else ""))
+    print(f"[scores] wrote {prefix.with_suffix('.json')}, .md" + "".join(f", {p}" for p in pngs))
     for c in result["cells"]:
-        print(f"  {c['algo']:11s} {c['task']} r={c['ratio']:g}: {c['mean']:.1f} +/- {c['std']:.1f} "
-              f"(n={c['n_seeds']}; paper {c['paper']})")
+        score = "no finite score" if c["mean"] is None else f"{c['mean']:.1f} +/- {c['std']:.1f}"
+        print(f"  {c['algo']:11s} {c['task']} r={c['ratio']:g}: {score} (n={c['n_seeds']}; paper {c['paper']})")
     return result
 
 

@@ -289,47 +289,8 @@ def test_bad_grid_file_and_flags_exit_2(tmp_path, capsys):
     assert not (tmp_path / "out").exists()
 
 
-# ---------------------------------------------------------------------- confidence intervals
-def test_bootstrap_difference_pairs_by_seed_and_is_reproducible():
-    from torchrl_lamo.sweep.table import bootstrap_difference
-
-    a = {0: 60.0, 1: 62.0, 2: 58.0, 3: 61.0, 4: 59.0}
-    same = bootstrap_difference(a, dict(a))
-    assert same["paired"] and same["diff"] == 0 and same["low"] == 0 and same["high"] == 0
-    # A constant per-seed gap of 10 with large between-seed spread: pairing removes the spread.
-    b = {s: v - 10 for s, v in a.items()}
-    r = bootstrap_difference(a, b)
-    assert r["diff"] == pytest.approx(10) and r["low"] == pytest.approx(10) and r["high"] == pytest.approx(10)
-    noisy = {0: 50.0, 1: 70.0, 2: 40.0, 3: 65.0, 4: 55.0}
-    r1, r2 = bootstrap_difference(a, noisy), bootstrap_difference(a, noisy)
-    assert r1 == r2 and r1["low"] < r1["diff"] < r1["high"] and r1["low"] < 0 < r1["high"]
-    unpaired = bootstrap_difference(a, {10: 40.0, 11: 42.0, 12: 41.0})
-    assert not unpaired["paired"] and unpaired["low"] > 0  # clearly separated
-    with pytest.raises(ValueError):
-        bootstrap_difference(a, {})
-
-
-def test_permutation_test_exact_p_values_and_their_floor():
-    from torchrl_lamo.sweep.table import permutation_test
-
-    a = {0: 60.0, 1: 62.0, 2: 58.0, 3: 61.0, 4: 59.0}
-    gap = permutation_test(a, {s: v - 10 for s, v in a.items()})  # every paired difference +10
-    assert gap["paired"] and gap["exact"] and gap["n_relabellings"] == 32
-    assert gap["p"] == pytest.approx(2 / 32) == gap["p_min"]  # the floor of 5 paired seeds: never < 0.05
-    assert permutation_test(a, dict(a))["p"] == 1.0
-    # one sign of five flipped: |mean| 6 is reached by the flips of that one seed and their mirrors
-    mixed = permutation_test({0: 10.0, 1: 10, 2: 10, 3: 10, 4: 0}, {0: 0.0, 1: 0, 2: 0, 3: 0, 4: 10})
-    assert mixed["p"] == pytest.approx(12 / 32)  # |sum| >= 30: 0 or 1 flips of the four tens, either sign
-    split = permutation_test({0: 5.0, 1: 6.0, 2: 7.0}, {10: 1.0, 11: 2.0, 12: 3.0})  # unpaired, separated
-    assert not split["paired"] and split["exact"] and split["n_relabellings"] == 20
-    assert split["p"] == pytest.approx(2 / 20) == split["p_min"]
-    many = permutation_test({i: float(i) for i in range(12)}, {100 + i: float(i) + 0.5 for i in range(12)},
-                            n_resamples=2000)
-    assert not many["exact"] and many["permutation_seed"] == 0 and 0.3 < many["p"] <= 1.0
-    with pytest.raises(ValueError):
-        permutation_test(a, {})
-
-
+# ---------------------------------------------------------------------- score table verdicts
+# (the statistics themselves: tests/test_stats.py)
 def test_score_table_verdicts_name_the_separation():
     import importlib.util
 
@@ -338,13 +299,16 @@ def test_score_table_verdicts_name_the_separation():
     spec.loader.exec_module(scores)
     cell = lambda algo, vals: {"task": "hopper", "ratio": 0.01, "algo": algo, "seeds": list(range(len(vals))),  # noqa: E731
                                "scores": vals, "mean": sum(vals) / len(vals)}
-    comps = scores.comparisons([cell("lamo", [60.0, 62, 61, 63, 59]), cell("bc", [40.0, 41, 43, 39, 42]),
-                                cell("iql", [58.0, 66, 55, 64, 61]), cell("cql", [70.0])])
+    comps = scores.comparisons([cell("lamo", [60.0, 62, 61, 63, 59, 60]), cell("bc", [40.0, 41, 43, 39, 42, 40]),
+                                cell("iql", [58.0, 66, 55, 64, 61, 60]), cell("cql", [70.0])])
     verdict = {c["other"]: c["verdict"] for c in comps}
-    assert verdict["bc"].startswith("LaMo beats BC beyond the 95% interval")
-    assert verdict["bc"].endswith("Permutation test p = 0.062 (paired, 5 vs 5 seeds: the smallest p possible is 0.062).")
-    assert "are not separated at this budget" in verdict["iql"]
-    assert verdict["cql"] == "LaMo vs CQL: one seed, no interval."
+    # 6 paired seeds: p = 2/64 for BC, Holm over the family of 2 tests (CQL has none) doubles it
+    assert verdict["bc"].startswith("LaMo and BC are not separated: mean difference +20.0 over 6 paired seeds, "
+                                    "exact permutation p = 0.031 (floor 0.031), Holm-adjusted over 2 comparisons p = 0.062")
+    assert "are not separated" in verdict["iql"]
+    assert verdict["cql"] == "LaMo vs CQL: fewer than 2 paired seeds, no test."
+    one = scores.comparisons([cell("lamo", [60.0, 62, 61, 63, 59, 60]), cell("bc", [40.0, 41, 43, 39, 42, 40])])
+    assert one[0]["verdict"].startswith("LaMo beats BC: ")  # a family of one: p = 0.031 < 0.05
     # the header says when cells ran with other library versions (a MuJoCo upgrade changes the data)
     runs = [{"versions": {"torch": "2.13.0", "mujoco": "4.0.1"}}, {"versions": {"torch": "2.13.0", "mujoco": "4.1.0"}},
             {"versions": {"torch": "2.13.0", "mujoco": "4.1.0"}}]
