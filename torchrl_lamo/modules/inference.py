@@ -61,7 +61,7 @@ class LaMoInferenceWrapper(TensorDictModuleBase):
         obs_shape: shape of one observation in the context (``(4, 84, 84)`` for stacked frames;
             default: the actor config's, else ``(obs_dim,)``).
         sample_seeds: discrete actions only: sample each env's action from the softmax of its
-            logits (the Decision Transformer's and LaMo's Atari evaluation) instead of the argmax,
+            logits (the Decision Transformer's Atari evaluation) instead of the argmax (LaMo's),
             env ``i`` from its own ``torch.Generator`` seeded with ``sample_seeds[i]`` (so an
             env's actions do not depend on the batch it runs in); see :meth:`set_sample_seeds`.
         observation_key, action_key, episode_reward_key, step_count_key, context_key:
