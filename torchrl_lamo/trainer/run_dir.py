@@ -3,8 +3,8 @@
 * A run folder is recognised by its marker file ``.torchrl_lamo_run`` (JSON: the algorithm and
   script that own it, and the data the run trains on), written when the run starts. Folders of
   earlier versions, without the marker, are recognised by a ``results.json`` naming its
-  ``"algorithm"`` and ``config`` beside a ``config.yaml`` (or a ``config.yaml`` of ours beside a
-  checkpoint). Every check below runs before anything is written.
+  ``"algorithm"`` and ``config`` beside a ``config.yaml``, or by a ``config.yaml`` of ours beside a
+  checkpoint or with nothing but a run's own files. Every check below runs before anything is written.
 * ``--out`` a missing or empty folder starts there. A folder that is not a run folder (a user's
   own files) is refused unless ``overwrite``; with it, only this module's own file names are
   written or replaced (:attr:`RunDir.OWN_FILES`, the marker, ``.lock``, and ``logs/``, which must
@@ -105,9 +105,18 @@ def run_owner(path: str | os.PathLike) -> RunOwner | None:
     if (isinstance(results, dict) and isinstance(results.get("algorithm"), str)
             and isinstance(results.get("config"), dict) and (path / CONFIG).is_file()):
         return RunOwner(results["algorithm"], "legacy")
-    if (path / STATE).is_file() and _config_is_ours(path / CONFIG):
-        return RunOwner(None, "legacy")  # cut after its first checkpoint, before its first results.json
+    if _config_is_ours(path / CONFIG):
+        # Cut after its first checkpoint, before its first results.json; or one that died before
+        # its first checkpoint, if nothing but a run's own files is there.
+        if (path / STATE).is_file() or all(_is_run_file(n) for n in os.listdir(path)):
+            return RunOwner(None, "legacy")
     return None
+
+
+def _is_run_file(name: str) -> bool:
+    """A name a run writes in its folder (temporary files of an atomic write included)."""
+    return (name in (*RunDir.OWN_FILES, LOCK, MARKER, LOGS, _WRITE_TEST)
+            or any(name.startswith(f".{own}.") for own in (*RunDir.OWN_FILES, MARKER, _WRITE_TEST)))
 
 
 def _config_is_ours(path: Path) -> bool:
