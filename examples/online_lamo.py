@@ -41,8 +41,9 @@ class Config(BaseConfig):
     init_from: str | None = field(default=None, metadata={
         "help": "an offline LaMo run folder (examples/offline_lamo.py --out) to fine-tune; its model settings are "
                 "used (the flags below describe the model only when training offline here)"})
-    offline_steps: int = field(default=0, metadata={
-        "help": "ODT pre-training steps on the offline data before the online phase (0 with --init-from)"})
+    offline_steps: int | None = field(default=None, metadata={
+        "help": "ODT pre-training steps on the offline data before the online phase (default: the preset's; "
+                "0 with --init-from)"})
     steps: int | None = field(default=None, metadata={
         "help": "derived: offline steps + online updates (set --offline-steps, --online-env-steps, "
                 "--frames-per-rollout, --updates-per-rollout instead)"})
@@ -82,6 +83,11 @@ class Config(BaseConfig):
         default="auto", metadata={"help": "language corpus"})
 
     def validate(self) -> None:
+        if self.init_from and self.offline_steps:
+            raise UsageError(f"--init-from and --offline-steps {self.offline_steps}: the offline phase is either the "
+                             "run folder's or trained here; pass one of them.")
+        if self.offline_steps is None:
+            self.offline_steps = 0 if self.init_from else OFFLINE_STEPS.get(self.preset or "paper", 0)
         for name in ("online_env_steps", "num_envs", "frames_per_rollout", "updates_per_rollout",
                      "online_eval_every", "buffer_capacity"):
             if getattr(self, name) is None or int(getattr(self, name)) < 1:
@@ -102,9 +108,6 @@ class Config(BaseConfig):
             raise UsageError(f"--steps {self.steps}: the total is derived here ({derived} = --offline-steps + "
                              "rollouts x --updates-per-rollout); set those instead and leave --steps out.")
         self.steps = derived
-        if self.init_from and self.offline_steps:
-            raise UsageError("--init-from and --offline-steps: the offline phase is either the run folder's or "
-                             "trained here; pass one of them.")
         super().validate()
         for name in ("online_target",):
             v = getattr(self, name)
@@ -155,6 +158,10 @@ class Config(BaseConfig):
             self.generate_transitions = run.get("generate_transitions")
 
 
+# Each preset's offline pre-training steps when no --init-from is given (with it: 0, the run
+# folder's training is the offline phase).
+OFFLINE_STEPS = {"paper": 10_000, "cpu": 200, "smoke": 4}
+
 PRESETS = {
     # ODT's settings (Zheng et al. 2022, and TorchRL's odt_config.yaml: K 20, evaluation K 5, batch 256,
     # lr 1e-4, weight decay 5e-4, warm-up 10,000, clip 0.25, 10,000 pre-training steps, 300 updates per
@@ -162,18 +169,18 @@ PRESETS = {
     # paper's LaMo model (GPT-2, LoRA rank 16). ODT's optimiser is LAMB; this uses AdamW.
     "paper": dict(backbone="gpt2", pretrained=True, finetune="lora", context_len=20, eval_context_len=5,
                   batch_size=256, lr=1e-4, weight_decay=5e-4, warmup_steps=10_000, grad_clip=0.25,
-                  offline_steps=10_000, eval_every=5000, online_env_steps=200_000, num_envs=1,
+                  eval_every=5000, online_env_steps=200_000, num_envs=1,
                   frames_per_rollout=1000, updates_per_rollout=300, online_eval_every=10_000,
                   buffer_capacity=1000, alpha_init=0.1, eval_episodes=10, targets="paper-ends", lm_weight=0.0),
     # A few thousand online env steps in ~10 min on 2 CPU cores (offline_lamo.py's cpu model and data).
     "cpu": dict(precision="fp32", backbone="smollm2-135m", pretrained=True, n_layers=2, finetune="lora",
-                context_len=10, batch_size=16, lr=3e-4, warmup_steps=50, offline_steps=200, eval_every=200,
+                context_len=10, batch_size=16, lr=3e-4, warmup_steps=50, eval_every=200,
                 online_env_steps=3000, num_envs=2, frames_per_rollout=500, updates_per_rollout=20,
                 online_eval_every=1000, buffer_capacity=1000, eval_episodes=3, targets="paper-ends",
                 lm_weight=0.0, generate_transitions=50_000, log_every=10),
     # Seconds: a tiny random GPT-2, a few steps, short episodes (tests).
     "smoke": dict(precision="fp32", backbone="gpt2-tiny", pretrained=False, finetune="lora", context_len=5,
-                  batch_size=8, warmup_steps=2, offline_steps=4, eval_every=4, online_env_steps=120, num_envs=2,
+                  batch_size=8, warmup_steps=2, eval_every=4, online_env_steps=120, num_envs=2,
                   frames_per_rollout=40, updates_per_rollout=2, online_eval_every=80, online_max_episode_steps=15,
                   buffer_capacity=50, eval_episodes=2, targets="paper-ends", eval_max_steps=30, lm_weight=0.0,
                   log_every=1),
