@@ -13,6 +13,7 @@ Public names:
   buffer's kept trajectories, for the value-based baselines;
 * :func:`load_minari_tensordict`: verified Minari -> memory-mapped TensorDict loader;
 * :func:`resolve_dataset`, :func:`ensure_dataset`, :func:`generated_dataset_id`;
+* :func:`data_fingerprint`: a content hash of a buffer's kept data (pinned by a run, checked on resume);
 * errors: :class:`DatasetNotFoundError`, :class:`UnknownDatasetError`,
   :class:`DatasetCorruptError`, :class:`InvalidDataError`;
 * :func:`generate_dataset`, :func:`train_policy`, :func:`load_policy`, :func:`evaluate_policy`
@@ -26,6 +27,7 @@ from .._utils.lazy import lazy_exports
 from .buffer import LaMoReplayBuffer, SegmentSampler, subsample_episodes
 from .corpus import LanguageCorpus, smollm2_tokenizer
 from .errors import DatasetCorruptError, DatasetNotFoundError, InvalidDataError, UnknownDatasetError
+from .fingerprint import data_fingerprint
 from .frames import FrameReplayBuffer, load_frame_dataset, make_replay_buffer
 from .generate import generate_dataset
 from .loader import load_minari_tensordict
@@ -56,6 +58,7 @@ __all__ = [
     "SegmentSampler",
     "TransitionSampler",
     "UnknownDatasetError",
+    "data_fingerprint",
     "ensure_dataset",
     "evaluate_policy",
     "generate_dataset",
