@@ -68,6 +68,44 @@ def main(argv=None) -> int:
     i.add_argument("--seed", type=seed_int, default=0)
 
     args = parser.parse_args(argv)
+    if args.cmd == "generate":
+        from .generate import MAX_NUM_ENVS
+
+        if args.num_envs > MAX_NUM_ENVS:  # before any env is made: thousands exhaust memory
+            print(f"error: --num-envs {args.num_envs}: must be <= {MAX_NUM_ENVS}.", file=sys.stderr)
+            return 2
+    state: dict = {}
+    if args.cmd == "generate":
+        _term_raises_interrupt()
+    try:
+        return _run(args, state)
+    except KeyboardInterrupt as err:  # SIGINT; GenerationInterrupted: SIGTERM
+        code = getattr(err, "exit_code", 130)
+        what = "SIGINT" if code == 130 else "SIGTERM" if code == 143 else f"signal {code - 128}"
+        if args.cmd != "generate":
+            print(f"interrupted ({what}).", file=sys.stderr)
+        elif "path" in state:
+            print(f"interrupted ({what}) after the dataset was complete: {state['path']} is in place "
+                  "(`python -m torchrl_lamo.datasets info` on it shows its summary).", file=sys.stderr)
+        else:
+            print(f"interrupted ({what}): nothing was written to the datasets root (the staging folder was "
+                  "removed); run the same command again to start over.", file=sys.stderr)
+        return code
+
+
+def _term_raises_interrupt() -> None:
+    """SIGTERM unwinds like Ctrl-C (staging folders and env workers cleaned up), exit 143."""
+    import signal
+
+    from .errors import GenerationInterrupted
+
+    def on_term(signum, frame):
+        raise GenerationInterrupted(signal.Signals(signum).name, 128 + signum)
+
+    signal.signal(signal.SIGTERM, on_term)
+
+
+def _run(args, state: dict) -> int:
     from ..envs.tasks import get_task
 
     try:
@@ -76,6 +114,7 @@ def main(argv=None) -> int:
 
             path = generate_dataset(args.name, transitions=args.transitions, seed=args.seed, out=args.out,
                                     policy_file=args.policy, num_envs=args.num_envs, workers=args.workers)
+            state["path"] = path
             from .frames import make_replay_buffer
 
             rb = make_replay_buffer(str(path), task=get_task(args.name))

@@ -9,6 +9,13 @@
   the file and what to do. Nothing is ever deleted or rewritten by the reader.
 * :class:`InvalidDataError` (a ``DatasetCorruptError``): readable data with non-finite or
   absurd values (see :func:`torchrl_lamo.datasets.loader.check_values`).
+* :class:`DataRootError` (a :class:`~torchrl_lamo._utils.errors.UsageError`): a datasets root that
+  cannot be written (a file, read-only, no permission, too little free space, the disk filled up);
+  raised before any collection starts where it can be known then.
+* :class:`DatasetExistsError` (a ``FileExistsError``): a generation whose dataset folder exists
+  (it is left untouched).
+* :class:`GenerationInterrupted` (a ``KeyboardInterrupt``): SIGTERM stopped a generation; its
+  :attr:`~GenerationInterrupted.exit_code` is 143.
 
 Every ``torch.load`` of the package's data goes through :func:`safe_torch_load`
 (``weights_only=True``); the messages never suggest loading with ``weights_only=False``.
@@ -19,7 +26,7 @@ import os
 from pathlib import Path
 from typing import Any, Sequence
 
-from .._utils.errors import UserError
+from .._utils.errors import UsageError, UserError
 
 __all__ = [
     "DatasetNotFoundError",
@@ -29,6 +36,9 @@ __all__ = [
     "safe_torch_load",
     "read_json",
     "reason",
+    "DataRootError",
+    "DatasetExistsError",
+    "GenerationInterrupted",
 ]
 
 
@@ -90,3 +100,23 @@ def read_json(path: str | os.PathLike, what: str, fix: str) -> Any:
         return json.loads(path.read_text(encoding="utf-8"))
     except Exception as err:
         raise DatasetCorruptError(f"could not read the {what} {path} ({reason(err)}); {fix}") from err
+
+class DataRootError(UsageError):
+    """A Minari datasets root (or another folder data are written to) that cannot take the data."""
+
+
+class DatasetExistsError(FileExistsError, UserError):
+    """A dataset folder that is in the way of a generation; it is left untouched."""
+
+    def __str__(self) -> str:
+        return self.args[0] if self.args else ""
+
+
+class GenerationInterrupted(KeyboardInterrupt):
+    """A signal stopped a generation; exit with :attr:`exit_code` (128 + the signal number).
+
+    A ``KeyboardInterrupt``, so that code catching ``Exception`` does not swallow it."""
+
+    def __init__(self, message: str, exit_code: int):
+        super().__init__(message)
+        self.exit_code = exit_code
