@@ -210,7 +210,14 @@ class LanguageCorpus:
         else:
             _, docs = corpus_documents(self.source, files)
             ids = self._tokenize(tokenizer, docs)
-            atomic_torch_save(ids, self.cache_path)
+            try:
+                atomic_torch_save(ids, self.cache_path)
+            except OSError as err:  # read-only or full cache: the ids are the same without it
+                from .errors import reason
+                from .loader import _note_once
+
+                _note_once(f"note: the corpus cache {self.cache_path} cannot be written ({reason(err)}); the corpus "
+                           "is tokenised again on each run. Set TORCHRL_LAMO_CACHE to a writable folder to cache it.")
         self.num_tokens = int(ids.numel())
         n = self.num_tokens // self.block_len
         if n < 1:

@@ -22,7 +22,9 @@ Every step of every episode is kept (no step is dropped at a time-limit end and
 no episode is shifted). The result is cached once, memory-mapped, under
 ``$TORCHRL_LAMO_CACHE`` (default ``~/.cache/torchrl_lamo``), keyed by the HDF5
 file's size and modification time, and written atomically (staging folder,
-then rename, :mod:`torchrl_lamo.datasets._staging`).
+then rename, :mod:`torchrl_lamo.datasets._staging`; two processes building one cache take turns).
+A cache that cannot be written (read-only or full file system, a file in the way) is skipped with
+one printed note: the data are then loaded into memory, the same values.
 
 Every load (fresh or from the cache) is checked once, vectorised, by :func:`check_values`:
 observations, actions and rewards must be finite and within :data:`VALUE_LIMITS`
@@ -47,7 +49,7 @@ from tensordict import TensorDict
 
 from .._utils.paths import cache_root
 from .._utils.io import atomic_write_json
-from ._staging import move_into_place, remove_stale_staging, staging_dir
+from ._staging import move_into_place, remove_stale_staging, staging_dir, target_lock, write_problem
 from .errors import DatasetCorruptError, InvalidDataError, read_json, reason
 from .resolve import ResolvedDataset, resolve_dataset
 
@@ -243,6 +245,41 @@ def load_minari_tensordict(
         return _load_cache(target, name, resolved)
     td = _build(open_minari(resolved), resolved)
     check_values(td, name, _regenerate_hint(resolved))  # bad data never reaches the cache
+    problem = _cache_write_problem(target.parent, td)
+    if problem is None:
+        try:
+            # Two processes caching one dataset take turns; the second finds the first one's cache.
+            with target_lock(target.parent, target.name):
+                if not (target / "complete.json").exists():
+                    _write_cache(td, target, resolved)
+        except OSError as err:  # read-only, no permission, disk full, a file in the way
+            problem = reason(err)
+    if problem is not None:
+        # The cache only saves time: the data are the same without it.
+        _note_once(f"note: the loader cache under {cache_root()} cannot be written ({problem}); {resolved.dataset_id} "
+                   "is loaded into memory instead (same data, built again on each load). Set TORCHRL_LAMO_CACHE "
+                   "to a writable folder to cache it.")
+        return td
+    return _load_cache(target, name, resolved)
+
+
+def _cache_write_problem(parent: Path, td: TensorDict) -> str | None:
+    """Why the cache of ``td`` cannot be written under ``parent`` (checked before writing: a memory
+    map written on a full disk kills the process with SIGBUS instead of raising)."""
+    import shutil
+
+    problem = write_problem(parent)
+    if problem is not None:
+        return problem
+    need = sum(int(t.numel()) * t.element_size() for t in td.values(include_nested=True, leaves_only=True))
+    need += 1 << 20
+    free = shutil.disk_usage(parent).free
+    if free < need:
+        return f"{free / 2**20:,.1f} MiB free, {need / 2**20:,.1f} MiB needed"
+    return None
+
+
+def _write_cache(td: TensorDict, target: Path, resolved: ResolvedDataset) -> None:
     remove_stale_staging(target.parent)  # left by a killed build (dead pid)
     with staging_dir(target.parent, "cache") as tmp:
         td.memmap(tmp / "td")
@@ -250,7 +287,17 @@ def load_minari_tensordict(
         atomic_write_json(tmp / "complete.json", {"dataset_id": resolved.dataset_id, "path": str(resolved.path),
                                                   "transitions": int(td.shape[0]), "files": files})
         move_into_place(tmp, target, replace=True)  # an incomplete cache folder of ours is replaced
-    return _load_cache(target, name, resolved)
+
+
+_NOTES: set[str] = set()
+
+
+def _note_once(msg: str) -> None:
+    import sys
+
+    if msg not in _NOTES:
+        _NOTES.add(msg)
+        print(msg, file=sys.stderr, flush=True)
 
 
 _REQUIRED = ("observation", "action", "episode", "step", ("next", "observation"), ("next", "reward"),

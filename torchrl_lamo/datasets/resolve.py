@@ -317,7 +317,8 @@ def ensure_dataset(name: str, *, task: Task | str, generate_transitions: int | N
     under its own sized id unless it is the canonical 1M / seed 0; for an id: the id's own
     size and seed are used). With ``generate_transitions=None`` the Minari remote is tried
     instead. Anything else that does not resolve raises :class:`DatasetNotFoundError`
-    listing what was searched.
+    listing what was searched. A trainer that finds another process generating the same id waits
+    for it and uses its dataset (``generated_now`` False).
     """
     task = _task(task)
     name = str(name)
@@ -343,14 +344,15 @@ def ensure_dataset(name: str, *, task: Task | str, generate_transitions: int | N
     root = minari_root()
     if _is_minari_dir(root / target):
         return target, False, 0.0
-    from .generate import generate_dataset
+    from .generate import _generate
 
     print(f"Dataset {name!r} not found (searched: {'; '.join(searched)}): generating {target} ({n} transitions, "
           f"seed {seed}) from the " + {"atari": "committed RAM controller", "kitchen": "scripted controller"}.get(
               task.suite, "committed behaviour policy") + "...")
     t0 = time.perf_counter()
-    generate_dataset(task.dataset_names[0], transitions=n, seed=seed, dataset_id=target, progress=progress)
-    return target, True, time.perf_counter() - t0
+    # exist_ok: another trainer may be generating the same id right now; it is waited for and used
+    _, generated = _generate(task.dataset_names[0], n, seed, None, None, 32, target, progress, 0, exist_ok=True)
+    return target, generated, (time.perf_counter() - t0) if generated else 0.0
 
 
 def _try_download(dataset_id: str) -> bool:
