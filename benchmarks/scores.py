@@ -420,8 +420,8 @@ def _statistics_markdown(result: dict) -> list[str]:
              f"percentile, {b.get('reps', 0):,} resamples, numpy seed {b.get('seed')}). Per task the matrix is one "
              "column of runs (so rliable's median, the median of the per-task means, is the mean there); over all "
              "tasks a method's runs are the seeds with a finite score on every task. "
-             "With 6 runs a task these intervals are wide and the percentile bootstrap under-covers: read them "
-             "with the tests below." + (f" Plots: {', '.join(f'`{p}`' for p in plots)}." if plots else ""), "",
+             "With a handful of runs a task these intervals are wide and the percentile bootstrap under-covers: "
+             "read them with the tests below." + (f" Plots: {', '.join(f'`{p}`' for p in plots)}." if plots else ""), "",
              "| scope | algorithm | runs | IQM | mean | median | optimality gap |", "|---|---|---|---|---|---|---|"]
     for sc in st.get("scopes") or []:
         for algo, agg in sc["aggregates"].items():
@@ -537,7 +537,7 @@ def plot_statistics(result: dict, prefix: Path) -> list[str]:
                                                         xlabel_y_coordinate=-0.35 if len(algos) < 5 else -0.12)
             fig.suptitle(f"{sc['scope']}: aggregates with {100 * st['bootstrap']['level']:g}% stratified bootstrap "
                          f"intervals (rliable, {st['bootstrap']['reps']:,} resamples, seed {st['bootstrap']['seed']})",
-                         y=1.08, fontsize=12)
+                         y=1 + 0.55 / fig.get_size_inches()[1], fontsize=12)  # above the panel titles
             parts.append(fig)
         # one file: the scopes' figures stacked (each is rliable's own layout)
         import io
