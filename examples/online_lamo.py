@@ -252,8 +252,10 @@ def main(argv=None) -> dict:
         return evaluator.evaluate(policy, round_index=trainer.eval_round(trainer.state.step))
 
     def header():
-        return s.header(params, {"init_from": init_info, **_phases(trainer, off, env_steps_at, online, buffer, cfg,
-                                                                   online_target, rollouts_total)})
+        phases = _phases(trainer, off, env_steps_at, online, buffer, cfg, online_target, rollouts_total)
+        if init_info is not None:  # the offline phase is the run folder's training
+            phases["offline"].update(steps=init_info["run_steps"], run_score=init_info["run_score"])
+        return s.header(params, {"init_from": init_info, **phases})
 
     trainer = OnlineTrainer(
         offline_steps=off, online_eval_steps=cfg.online_eval_every // cfg.frames_per_rollout * U,
@@ -395,7 +397,12 @@ def _stochastic_actor(cfg: Config, data, task):
         if unexpected or any(not n.startswith("action_log_std.") for n in new):
             raise UsageError(f"--init-from {cfg.init_from}: its checkpoint does not fit a LaMo actor of its own "
                              f"config (unexpected {sorted(unexpected)[:3]}, missing {new[:3]}).")
-        info = {"run": str(Path(cfg.init_from).resolve()), "actor_config": lcfg.to_dict(), "new_parameters": new}
+        try:
+            run_res = json.loads((Path(cfg.init_from) / "results.json").read_text())
+        except (OSError, ValueError):
+            run_res = {}
+        info = {"run": str(Path(cfg.init_from).resolve()), "run_steps": (run_res.get("train") or {}).get("steps"),
+                "run_score": run_res.get("score"), "actor_config": lcfg.to_dict(), "new_parameters": new}
         return actor, info
     lcfg = LaMoConfig(obs_dim=data.obs_dim, act_dim=data.act_dim, backbone=cfg.backbone, pretrained=cfg.pretrained,
                       n_layers=cfg.n_layers, finetune=cfg.finetune, lora_rank=cfg.lora_rank, lora_alpha=cfg.lora_alpha,
