@@ -573,10 +573,10 @@ def cli(main: Callable[[list[str] | None], Any], argv=None) -> None:
         if str(err):  # empty on ranks > 0 of a torchrun run: rank 0 says where the run stopped
             print(str(err), file=sys.stderr)
         sys.exit(err.exit_code)
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as err:  # before training (GenerationInterrupted: SIGTERM while generating data)
         print("interrupted; a run that had saved a checkpoint continues with --resume <its --out>.",
               file=sys.stderr)
-        sys.exit(130)
+        sys.exit(getattr(err, "exit_code", 130))
     except TrainingDiverged as err:  # a result of the run, recorded in its results.json: exit 3
         if debug:
             raise
