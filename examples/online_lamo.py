@@ -121,6 +121,12 @@ class Config(BaseConfig):
             v = getattr(self, name)
             if v is not None and v < 1:
                 raise UsageError(f"--{name.replace('_', '-')} {v}: must be >= 1 (or omitted).")
+        from torchrl_lamo.envs.tasks import get_task
+
+        task = get_task(self.env)
+        if task.is_atari or task.is_kitchen:
+            raise UsageError(f"--env {self.env}: online fine-tuning is for the continuous MuJoCo tasks (hopper, "
+                             "walker2d, halfcheetah, ...).")
         if self.init_from:
             self._check_init_from()
 
@@ -203,9 +209,6 @@ def main(argv=None) -> dict:
 
     s = OfflineSession(cfg, "online-lamo", "Online LaMo (ODT)", out_prefix="online-lamo")
     data, device, task = s.data, s.device, s.task
-    if task.is_atari or task.is_kitchen:
-        raise UsageError(f"--env {cfg.env}: online fine-tuning is for the continuous MuJoCo tasks (hopper, walker2d, "
-                         "halfcheetah, ...).")
 
     # ---- the stochastic actor: from the run folder, or fresh for the offline phase here
     actor, init_info = _stochastic_actor(cfg, data, task)
