@@ -202,7 +202,12 @@ def test_two_sweeps_on_one_grid_the_second_exits_2_naming_the_first(tmp_path):
     try:
         _wait_for(lambda: (tmp_path / "runs" / "s19" / "hopper-r1-s0" / "started").exists(), first, "the first cell")
         second = _sweep(grid)
-        out, err = second.communicate(timeout=120)
+        try:
+            out, err = second.communicate(timeout=120)
+        except subprocess.TimeoutExpired:  # today's behaviour: it runs (and retries) the cell the first holds
+            second.send_signal(signal.SIGTERM)
+            second.communicate(timeout=60)
+            raise
         assert second.returncode == 2, (out, err)
         line = err.strip().splitlines()[-1]
         assert line.startswith("error: ") and f"another sweep is running on these run folders (pid {first.pid}" in line
