@@ -94,11 +94,11 @@ def _wait_for(cond, p: subprocess.Popen, what: str, timeout: float = 180) -> Non
         time.sleep(0.1)
 
 
-def _collecting(log: Path) -> bool:
-    """The generation's progress bar has advanced (collection is under way)."""
+def _collecting(log: Path, root: Path) -> bool:
+    """Collection is under way: its progress bar is shown and its staging folder exists."""
     err = log.with_suffix(".err")
-    return err.exists() and "generate Hopper-v5:" in err.read_text(errors="replace") and \
-        any(f"| {n}" in err.read_text(errors="replace") for n in "123456789")
+    return err.exists() and "generate Hopper-v5:" in err.read_text(errors="replace") and root.is_dir() and \
+        any(p.name.startswith(".tmp-torchrl_lamo-") for p in root.iterdir())
 
 
 def _mount_wrap(cmd: list, mounts: list[str]) -> list:
@@ -310,7 +310,7 @@ def test_signal_during_generate_exits_with_one_line(roots, tmp_path, sig, code):
     minari, cache = roots
     log = tmp_path / "logs" / "sig"
     p = _start([*CLI, *GEN_LONG], _env(minari, cache), log)
-    _wait_for(lambda: _collecting(log), p, "collection to start")
+    _wait_for(lambda: _collecting(log, minari), p, "collection to start")
     p.send_signal(sig)
     rc, out, err = _finish(p, log)
     lines = _lines(err)
@@ -323,9 +323,9 @@ def test_signal_during_generate_exits_with_one_line(roots, tmp_path, sig, code):
 def test_kill_9_during_generate_then_rerun(roots, tmp_path):
     minari, cache = roots
     log = tmp_path / "logs" / "k9"
-    args = ["generate", "hopper-medium", "--transitions", "20000", "--num-envs", "8"]
+    args = ["generate", "hopper-medium", "--transitions", "3000", "--num-envs", "8"]
     p = _start([*CLI, *args], _env(minari, cache), log)
-    _wait_for(lambda: _collecting(log), p, "collection to start")
+    _wait_for(lambda: _collecting(log, minari), p, "collection to start")
     p.kill()
     p.wait()
     assert _datasets(minari) == []
@@ -333,7 +333,7 @@ def test_kill_9_during_generate_then_rerun(roots, tmp_path):
     assert stale, "a staging folder of the killed run is expected"
     rc, out, err = _run([*CLI, *args], _env(minari, cache), tmp_path / "logs" / "k9-rerun")
     assert rc == 0, _describe(rc, out, err)
-    assert _datasets(minari) == ["torchrl_lamo/hopper/medium-20k-seed0-v0"]
+    assert _datasets(minari) == ["torchrl_lamo/hopper/medium-3k-seed0-v0"]
     assert _leftovers(minari) == [] and not any(d.exists() for d in stale)
 
 
@@ -413,3 +413,25 @@ def test_appeared_dataset_of_another_generation_is_refused(roots, tmp_path, monk
     meta["torchrl_lamo"] = json.dumps({**json.loads(meta["torchrl_lamo"]), "policy_file": "hopper-medium.safetensors"})
     (final / "data" / "metadata.json").write_text(json.dumps(meta))
     assert gen._existing(final, request, exist_ok=True, appeared=True) == final  # the same generation: used
+
+
+@pytest.mark.slow
+def test_trainer_interrupted_while_generating_then_rerun(roots, tmp_path):
+    """SIGTERM while ``--generate-transitions`` collects: exit 143, no dataset or staging folder left;
+    the same command again generates and trains."""
+    minari, cache = roots
+    out = tmp_path / "run"
+    cmd = [sys.executable, "examples/offline_bc.py", "--preset", "smoke", "--threads", "1", "--no-progress",
+           "--generate-transitions", "6000", "--out", str(out)]
+    log = tmp_path / "logs" / "tr"
+    p = _start(cmd, _env(minari, cache), log)
+    _wait_for(lambda: minari.is_dir() and any(d.name.startswith(".tmp-torchrl_lamo-") for d in minari.iterdir()),
+              p, "the generation's staging folder")
+    p.send_signal(signal.SIGTERM)
+    rc, o, err = _finish(p, log)
+    assert rc == 143 and "Traceback" not in err, _describe(rc, o, err)
+    assert _datasets(minari) == [] and _leftovers(minari) == []
+    rc, o, err = _run(cmd, _env(minari, cache), tmp_path / "logs" / "tr-rerun")
+    assert rc == 0, _describe(rc, o, err)
+    assert json.loads((out / "results.json").read_text())["dataset"]["generated_this_run"] is True
+    assert _datasets(minari) == ["torchrl_lamo/hopper/medium-6k-seed0-v0"] and _leftovers(minari) == []
