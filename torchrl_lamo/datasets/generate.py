@@ -277,6 +277,8 @@ def generate_dataset(
     dataset_id: str | None = None,
     progress: bool = True,
     workers: int = 0,
+    exist_ok: bool = False,
+    info: dict | None = None,
 ) -> Path:
     """Generate the dataset ``name`` and return its Minari dataset directory.
 
@@ -294,6 +296,9 @@ def generate_dataset(
             ``seed``: ``torchrl_lamo/<task>/medium-v0`` only for 1M transitions and seed 0).
         workers: step the ``num_envs`` envs in worker processes (``AsyncVectorEnv``); the
             data are identical to ``workers=0``.
+        exist_ok: return an existing dataset of the same generation instead of raising.
+        info: if given, ``info["generated"]`` is set: False when an existing dataset (or one another
+            process wrote while this one waited) was returned.
 
     Two processes generating the same id into one root take turns (an ``flock``): the second
     waits, then returns the first one's dataset if it is the same generation (same size, seed,
@@ -306,7 +311,11 @@ def generate_dataset(
         GenerationInterrupted: SIGTERM (``KeyboardInterrupt``: SIGINT); nothing was written
             under ``out`` but the (removed) staging folder.
     """
-    return _generate(name, transitions, seed, out, policy_file, num_envs, dataset_id, progress, workers)[0]
+    path, generated = _generate(name, transitions, seed, out, policy_file, num_envs, dataset_id, progress, workers,
+                                exist_ok)
+    if info is not None:
+        info["generated"] = generated
+    return path
 
 
 def _generate(name, transitions, seed, out, policy_file, num_envs, dataset_id, progress, workers,

@@ -344,14 +344,17 @@ def ensure_dataset(name: str, *, task: Task | str, generate_transitions: int | N
     root = minari_root()
     if _is_minari_dir(root / target):
         return target, False, 0.0
-    from .generate import _generate
+    from . import generate
 
     print(f"Dataset {name!r} not found (searched: {'; '.join(searched)}): generating {target} ({n} transitions, "
           f"seed {seed}) from the " + {"atari": "committed RAM controller", "kitchen": "scripted controller"}.get(
               task.suite, "committed behaviour policy") + "...")
     t0 = time.perf_counter()
     # exist_ok: another trainer may be generating the same id right now; it is waited for and used
-    _, generated = _generate(task.dataset_names[0], n, seed, None, None, 32, target, progress, 0, exist_ok=True)
+    info: dict = {}
+    generate.generate_dataset(task.dataset_names[0], transitions=n, seed=seed, dataset_id=target, progress=progress,
+                              exist_ok=True, info=info)
+    generated = info.get("generated", True)
     return target, generated, (time.perf_counter() - t0) if generated else 0.0
 
 
