@@ -104,6 +104,11 @@ def one_error_line(r) -> str:
     return r.lines[0]
 
 
+def marker(folder: Path) -> dict | None:
+    path = Path(folder) / ".torchrl_lamo_run"
+    return json.loads(path.read_text()) if path.exists() else None
+
+
 def loss_rows(out: Path) -> list[int]:
     path = next(Path(out).glob("logs/*/scalars/train/loss_action.csv"))
     return [int(line.split(",")[0]) for line in path.read_text().splitlines() if line.strip()]
@@ -121,7 +126,7 @@ def job_data_changed(tmp: Path):
     first = run("offline_bc", COMMON + BC + ["--out", out, "--stop-after", "2", "--generate-transitions", "1000"],
                 env, tmp)
     assert first.rc == 0, first.describe()
-    pinned = json.loads((out / ".torchrl_lamo_run").read_text())["data"]
+    pinned = (marker(out) or {}).get("data")
     shutil.copytree(out, copy)
     shutil.rmtree(root / sized)
     write_tiny(root, 4, sized)
@@ -162,7 +167,7 @@ def job_other_scripts(tmp: Path):
 def _user_folder(path: Path, logs: bool) -> Path:
     path.mkdir(parents=True)
     (path / "config.yaml").write_text("learning_rate: 0.1  # my own experiment\n")
-    (path / "results.json").write_text(json.dumps({"finished": True, "score": 87.5}))
+    (path / "results.json").write_text(json.dumps({"score": 87.5, "seeds": 3}))
     (path / "curve.png").write_bytes(b"\x89PNG my plot")
     (path / "notes.txt").write_text("do not lose me\n")
     if logs:
@@ -187,7 +192,7 @@ def job_user_folders(tmp: Path):
     r = run("offline_bc", COMMON + short + ["--out", plain, "--overwrite"], env, tmp)
     out["overwrite-plain"] = dict(result=r, notes_kept=(plain / "notes.txt").read_bytes() == notes,
                                   config=(plain / "config.yaml").read_text(),
-                                  marker=json.loads((plain / ".torchrl_lamo_run").read_text()))
+                                  marker=marker(plain))
     # --overwrite of a run of ours (the one just written): a clean log, not the old rows then the new ones
     old_rows = loss_rows(plain) if r.rc == 0 else None
     r = run("offline_bc", COMMON + ["--steps", "1", "--eval-every", "1", "--log-every", "1", "--out", plain,
@@ -248,9 +253,9 @@ def _get(jobs, name):
 @needs("data_changed")
 def test_resume_refuses_other_data_under_the_same_id(jobs):
     got = _get(jobs, "data_changed")
+    line = one_error_line(got["same_id"])
     pinned = got["pinned"]
     assert pinned["resolved_id"] == "torchrl_lamo/hopper/medium-1k-seed0-v0" and len(pinned["fingerprint"]) == 32, pinned
-    line = one_error_line(got["same_id"])
     assert "--resume" in line and pinned["resolved_id"] in line and pinned["fingerprint"][:12] in line, line
     assert "--out" in line, line  # what to do
     changed = {k for k in got["before"].keys() | got["after"].keys()
@@ -287,7 +292,8 @@ def test_another_scripts_run_folder_is_one_line_and_nothing_written(jobs, case):
 def test_a_users_folder_is_refused_and_untouched(jobs, case):
     got = _get(jobs, "user_folders")[case]
     line = one_error_line(got["result"])
-    assert "--out" in line and ("--overwrite" in line if case == "out" else "logs" in line), line
+    assert "--out" in line and ("not a torchrl_lamo run folder" in line and "--overwrite" in line
+                                if case == "out" else "logs" in line), line
     assert got["after"] == got["before"], "a user's folder was changed"
 
 
@@ -296,7 +302,8 @@ def test_overwrite_of_a_users_folder_writes_only_run_files(jobs):
     got = _get(jobs, "user_folders")["overwrite-plain"]
     assert got["result"].rc == 0, got["result"].describe()
     assert got["notes_kept"], "--overwrite deleted or changed a file that is not the run's"
-    assert got["config"].startswith("# torchrl_lamo run config") and got["marker"]["algorithm"] == "bc"
+    assert got["config"].startswith("# torchrl_lamo run config"), got["config"]
+    assert (got["marker"] or {}).get("algorithm") == "bc", f"no run marker written: {got['marker']}"
 
 
 @needs("user_folders")
