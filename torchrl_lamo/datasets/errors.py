@@ -101,6 +101,7 @@ def read_json(path: str | os.PathLike, what: str, fix: str) -> Any:
     except Exception as err:
         raise DatasetCorruptError(f"could not read the {what} {path} ({reason(err)}); {fix}") from err
 
+
 class DataRootError(UsageError):
     """A Minari datasets root (or another folder data are written to) that cannot take the data."""
 
