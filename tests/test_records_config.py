@@ -226,11 +226,14 @@ def test_a_script_that_cannot_resolve_leaves_its_record_unmatched(tmp_path, caps
     script = _tiny(tmp_path / "s")
     grid, _, fresh = _record_and_forget(tmp_path, script)
     _tiny(tmp_path / "s", {**PRESETS, "cpu": {**PRESETS["cpu"], "steps": 0}})  # the preset no longer validates
-    dry = main([str(grid), "--out", str(fresh), "--dry-run"])
-    assert [c["status"] for c in dry["cells"]] == ["dry-run"]
+    # The record is not taken as this cell's (it cannot be checked) ... and the pre-flight then refuses
+    # the grid before any cell starts, naming the cell and the bad value (it would fail in every cell).
+    with pytest.raises(UsageError, match=r"tiny hopper r=1 s=0: tiny.py: --steps 0: must be >= 1\. No cell was started"):
+        main([str(grid), "--out", str(fresh), "--dry-run"])
     out = capsys.readouterr().out
     assert "[sweep] record of tiny hopper r=1 s=0 cannot be checked (tiny.py --print-config: --steps 0: must be " \
            ">= 1.); the cell runs again" in out
+    assert not (fresh / "tiny").exists()
 
 
 def test_a_finished_run_folder_with_another_config_is_kept_and_named(tmp_path, capsys, resolve_in_process):
