@@ -378,3 +378,20 @@ def test_out_symlinks(tmp_path):
     with pytest.raises(UsageError, match="lock"):
         RunDir(folder, algorithm="bc", overwrite=True)
     assert target.read_text() == "precious\n"
+
+
+def test_pinned_data_of_a_folder_of_an_earlier_version(tmp_path):
+    """A folder without the marker pins the id its results.json records (no fingerprint: the
+    resume then records one); the marker's pin wins once written."""
+    from torchrl_lamo.trainer.run_dir import RunDir
+
+    folder = tmp_path / "legacy"
+    with RunDir(folder, algorithm="bc") as run:
+        (folder / ".torchrl_lamo_run").unlink()
+        (folder / "results.json").write_text(json.dumps({"algorithm": "bc", "config": {}, "dataset": {
+            "dataset": "torchrl_lamo/hopper/medium-v0"}}))
+        assert run.pinned_data() == {"resolved_id": "torchrl_lamo/hopper/medium-v0", "fingerprint": None,
+                                     "pinned": "results.json"}
+        run.pin_data({"resolved_id": "torchrl_lamo/hopper/medium-v0", "fingerprint": "f" * 32})
+        assert run.pinned_data()["fingerprint"] == "f" * 32
+        assert json.loads((folder / ".torchrl_lamo_run").read_text())["algorithm"] == "bc"
