@@ -200,7 +200,10 @@ class _ByTask(dict):
 # preset: the first 2 SmolLM2 blocks and the DQN CNN, short contexts, 1,500 steps (400 do not beat random:
 # docs/atari.md), 50K generated transitions, one evaluation capped at 2,500 steps (a policy that never
 # serves would otherwise run 27,000).
-PRESETS["paper"] = _ByTask(PRESETS["paper"], atari=dict(eval_max_steps=27_000, eval_action="argmax"))
+# LaMo's own Atari code also clips gradients at 1.0 and runs LoRA at rank 32 (the row), alpha 32 and no
+# LoRA dropout. Its minGPT token-count warm-up + cosine schedule is not reproduced (docs/atari.md says why).
+PRESETS["paper"] = _ByTask(PRESETS["paper"], atari=dict(eval_max_steps=27_000, eval_action="argmax", grad_clip=1.0,
+                                                        lora_alpha=32.0, lora_dropout=0.0))
 # Kitchen (cpu preset): 2,000 steps evaluated every 250; at the MuJoCo 400 steps no method completed a
 # subtask on the scripted kitchen-partial (benchmarks/grids/cpu_kitchen.yaml, docs/kitchen.md).
 KITCHEN_CPU = dict(steps=2000, eval_every=250)

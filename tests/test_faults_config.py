@@ -299,3 +299,20 @@ def test_user_errors_share_one_base():
     for cls in (UsageError, DatasetCorruptError, DatasetNotFoundError, InvalidDataError):
         assert issubclass(cls, UserError) and _is_user_error(cls("x"))
     assert not _is_user_error(RuntimeError("a bug"))
+
+
+# ====================================================================== a check must not refuse a good preset
+def test_atari_paper_preset_passes_the_memory_check_and_carries_lamos_atari_settings(tmp_path, capsys):
+    """Atari's evaluator trims frames out of the stored rollout, so full 27,000-step games fit in RAM;
+    the paper preset on a game also takes LaMo's Atari optimisation settings (issue 28, section 3)."""
+    sys.path.insert(0, str(ROOT / "examples"))
+    try:
+        import offline_lamo
+    finally:
+        sys.path.pop(0)
+    with pytest.raises(SystemExit) as exit_:
+        offline_lamo.main(["--preset", "paper", "--env", "breakout", "--print-config"])
+    assert exit_.value.code == 0
+    cfg = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert (cfg["eval_max_steps"], cfg["eval_episodes"], cfg["eval_action"]) == (27_000, 20, "argmax")
+    assert (cfg["grad_clip"], cfg["lora_rank"], cfg["lora_alpha"], cfg["lora_dropout"]) == (1.0, 32, 32.0, 0.0)

@@ -208,8 +208,11 @@ class BaseConfig:
                   lambda: _free_gpu(self.device) if on_gpu else _free_ram(), "one training step")
         n_targets = len(parse_targets(self.targets, task))
         obs, act = _obs_act_bytes(task)
-        # per episode: the env instance (>= 1 MiB for MuJoCo / ALE) and its rollout (obs, next obs, action)
-        per_episode = n_targets * (_ENV_BYTES + self.eval_max_steps * (2 * obs + 2 * act + 16))
+        # per episode: the env instance (>= 1 MiB for MuJoCo / ALE) and its rollout (obs, next obs, action);
+        # Atari's evaluator trims the frames out of the stored rollout (evaluation/evaluator.py), so there
+        # only the live frame stacks count, not one per step.
+        stored_obs = 0 if task.is_atari else 2 * obs
+        per_episode = n_targets * (_ENV_BYTES + 2 * obs + self.eval_max_steps * (stored_obs + 2 * act + 16))
         share = math.ceil(self.eval_episodes * local / world)
         _fits("eval_episodes", self.eval_episodes, share * per_episode, per_episode * share / self.eval_episodes,
               "RAM", _free_ram, f"one evaluation round ({n_targets} targets x {self.eval_episodes} episodes of up to "
