@@ -54,14 +54,14 @@ def _worker_load(args) -> dict:
     import transformers
 
     transformers.logging.disable_progress_bar()
-    from torchrl_lamo.modules.backbones import SMOLLM2_NAME, load_backbone
-    from torchrl_lamo.modules import backbones as bb
+    from torchrl_lamo.modules.backbones import SMOLLM2_NAME, load_backbone, smollm2_gguf_path
+    from torchrl_lamo.modules.backbones.gguf_cache import gguf_cache_path
 
     t1 = time.perf_counter()
     c1 = time.process_time()
     backbone = load_backbone(SMOLLM2_NAME, n_layers=args.n_layers, gguf_cache=args.mode != "gguf")
     t2, c2 = time.perf_counter(), time.process_time()
-    path, _ = bb._gguf_cache_path(bb.smollm2_gguf_path(), args.n_layers)
+    path, _ = gguf_cache_path(smollm2_gguf_path(), args.n_layers)
     import resource
 
     return {

@@ -266,7 +266,7 @@ def test_no_parser_of_the_project_allows_abbreviations():
 
 # ====================================================================== in-process
 def test_backbone_facts_read_without_weights_match_the_loaded_configs():
-    """lm_info's built-in table is what backbones.py builds (so the up-front checks use the real
+    """lm_info's built-in table is what modules/backbones/ builds (so the up-front checks use the real
     block counts and position limits)."""
     from torchrl_lamo._utils.lm_info import RANDOM_ONLY, describe_backbone
     from torchrl_lamo.modules import backbones

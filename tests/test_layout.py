@@ -1,6 +1,6 @@
 """The package layout rule: each part imports only the parts below it, and no module cycle.
 
-Order (lowest first): _utils < envs < modules < objectives < datasets < evaluation < trainer < sweep.
+Order (lowest first): _utils < functional < envs < modules < objectives < datasets < evaluation < trainer < sweep.
 The package root (``torchrl_lamo/__init__.py``) re-exports lazily and is exempt.
 """
 
@@ -8,7 +8,7 @@ import ast
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1] / "torchrl_lamo"
-ORDER = ["_utils", "envs", "modules", "objectives", "datasets", "evaluation", "trainer", "sweep"]
+ORDER = ["_utils", "functional", "envs", "modules", "objectives", "datasets", "evaluation", "trainer", "sweep"]
 
 
 def _modules():

@@ -1,7 +1,7 @@
 """torchrl-lamo: LaMo (Language Models for Motion Control) as TorchRL-native parts.
 
 Layout (each folder imports only the ones before it in this list; ``tests/test_layout.py``):
-``_utils`` (IO, RNG, seeds, runtime, errors) < ``envs`` (task registry) < ``modules``
+``_utils`` (IO, RNG, seeds, runtime, errors) < ``functional`` (the chunked LM cross-entropy) < ``envs`` (task registry) < ``modules``
 (backbones, actor, inference wrapper) < ``objectives`` (LaMoLoss) < ``datasets`` (data,
 corpus, behaviour policies) < ``evaluation`` < ``trainer`` (run folder, loop, config, logging).
 

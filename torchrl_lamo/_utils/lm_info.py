@@ -2,7 +2,7 @@
 the command line checks before any work (blocks, width, positions, vocabulary).
 
 :func:`describe_backbone` reads only a config: the built-in tables (the same values
-``torchrl_lamo/modules/backbones.py`` builds; ``tests/test_faults_config.py`` compares them), a
+``torchrl_lamo/modules/backbones/`` builds; ``tests/test_faults_config.py`` compares them), a
 local model directory's ``config.json``, the header of a ``.gguf`` file (key-value section only,
 tensors never touched), or the hub's ``config.json`` (the local cache first; offline, nothing
 else). A name none of these knows raises :class:`BackboneNotFound` with what was tried.
@@ -48,7 +48,7 @@ def _gpt2(n_embd=768, n_layer=12, n_positions=1024, vocab_size=50257, **_):
                 vocab_size=vocab_size)
 
 
-# The architectures backbones.py knows without the hub (_KNOWN_CONFIGS, _RANDOM_ONLY).
+# The architectures backbones/registry.py knows without the hub (KNOWN_CONFIGS, RANDOM_ONLY).
 _KNOWN = {
     "gpt2": _gpt2(),
     "openai-community/gpt2": _gpt2(),
