@@ -78,7 +78,7 @@ def _lscpu_model() -> str:
 
 def _versions() -> dict:
     try:
-        from torchrl_lamo._utils.runtime import versions
+        from torchrl_lamo.utils import versions
 
         return versions()
     except Exception:  # noqa: BLE001 - the package may be mid-restructure; fall back to __version__
@@ -114,9 +114,9 @@ def machine_info(device: torch.device) -> dict:
 
 
 def cpu_bf16_support() -> dict:
-    """:func:`torchrl_lamo._utils.precision.cpu_bf16_support` (flags read by torch's cpuinfo)."""
+    """:func:`torchrl_lamo.utils.cpu_bf16_support` (flags read by torch's cpuinfo)."""
     try:
-        from torchrl_lamo._utils.precision import cpu_bf16_support as f
+        from torchrl_lamo.utils import cpu_bf16_support as f
 
         return dict(f())
     except Exception as err:  # noqa: BLE001
@@ -162,10 +162,10 @@ def precisions_to_run(choice: str | None, device: torch.device) -> list[str]:
     native bf16 (AMX-BF16 / AVX512-BF16), else ``["fp32"]``; on CUDA ``["bf16"]`` (the
     scripts' former CUDA default; ``gpu_check.sh`` is sized for it) or ``["fp32"]``.
     ``"auto"`` / ``"fp32"`` / ``"bf16"``: that one precision, resolved and checked by
-    :func:`torchrl_lamo._utils.precision.resolve_precision` (``bf16`` where it is not
+    :func:`torchrl_lamo.utils.resolve_precision` (``bf16`` where it is not
     native raises its one-line ``ValueError``).
     """
-    from torchrl_lamo._utils.precision import precision_name, resolve_precision
+    from torchrl_lamo.utils import precision_name, resolve_precision
 
     if choice is None:
         auto = precision_name(resolve_precision("auto", device))
@@ -207,7 +207,7 @@ def smollm2_shape_dir() -> str:
     d.mkdir(parents=True, exist_ok=True)
     text = json.dumps(SMOLLM2_135M_CONFIG, indent=1, sort_keys=True)
     if not (d / "config.json").exists() or (d / "config.json").read_text() != text:
-        from torchrl_lamo._utils.io import atomic_write_bytes
+        from torchrl_lamo.utils import atomic_write_bytes
 
         atomic_write_bytes(d / "config.json", text.encode())
     return str(d)
@@ -557,7 +557,7 @@ class RSSMonitor:
 
 # --------------------------------------------------------------------------- output
 def write_json(path: Path, obj) -> None:
-    from torchrl_lamo._utils.io import atomic_write_bytes
+    from torchrl_lamo.utils import atomic_write_bytes
 
     atomic_write_bytes(path, json.dumps(obj, indent=2, default=_jsonable).encode())
 

@@ -23,7 +23,7 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
-from torchrl_lamo._utils.io import atomic_write_json
+from torchrl_lamo.utils import atomic_write_json
 from torchrl_lamo.datasets.frames import FrameDataset, FrameReplayBuffer
 
 

@@ -6,7 +6,7 @@ Q/K/V, MLP embeddings, batch 16, K 10 (30 tokens); the evaluation call is a no-g
 forward at batch ``--eval-batch`` (the episodes of one round). For each precision (fp32,
 and bf16 where the CPU runs it natively): the step as the trainer runs it (autocast
 forward + LaMoLoss, backward, grad clip, AdamW), eager and compiled with
-:func:`torchrl_lamo._utils.compile.compile_policy` (``LaMoActor.predict`` as one graph);
+:func:`torchrl_lamo.utils.compile_policy` (``LaMoActor.predict`` as one graph);
 the compile time is the first compiled step (or call) minus an eager one. Inductor's
 caches go to a fresh temporary folder, so the compile times are cold-cache ones. Also
 records the compiled-vs-eager differences of the loss and of the gradients on the same
@@ -64,8 +64,8 @@ def _timed(fn, device):
 
 def run_precision(args, precision: str, compiled: bool) -> dict:
     from torchrl_lamo import LaMoLoss
-    from torchrl_lamo._utils.compile import compile_policy
-    from torchrl_lamo._utils.precision import autocast
+    from torchrl_lamo.utils import compile_policy
+    from torchrl_lamo.utils import autocast
     from torchrl_lamo.trainer.optim import make_optimizer
 
     device, dtype = torch.device(args.device), C.precision_dtype(precision)
@@ -112,8 +112,8 @@ def run_precision(args, precision: str, compiled: bool) -> dict:
 def differences(args, precision: str) -> dict:
     """Compiled vs eager loss and gradients, same weights and batch, dropout off (eval mode)."""
     from torchrl_lamo import LaMoLoss
-    from torchrl_lamo._utils.compile import compile_policy
-    from torchrl_lamo._utils.precision import autocast
+    from torchrl_lamo.utils import compile_policy
+    from torchrl_lamo.utils import autocast
 
     device, dtype = torch.device(args.device), C.precision_dtype(precision)
     batch = _batch(args.batch_size, args.context_len, device)

@@ -36,7 +36,7 @@ def worker(args) -> None:
     import torch
 
     from torchrl_lamo import LaMoActor, LaMoConfig
-    from torchrl_lamo._utils.distributed import init_distributed
+    from torchrl_lamo.utils import init_distributed
     from torchrl_lamo.envs.tasks import get_task
     from torchrl_lamo.evaluation import Evaluator
 

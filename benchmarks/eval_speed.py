@@ -57,7 +57,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _common as C  # noqa: E402
 
-from torchrl_lamo._utils.precision import PRECISION_CHOICES, autocast as autocast_ctx  # noqa: E402
+from torchrl_lamo.utils import PRECISION_CHOICES, autocast as autocast_ctx  # noqa: E402
 
 
 class _TimedPredict:
@@ -240,7 +240,7 @@ def main(argv=None) -> dict:
         actors[C.BF16_STORED] = (copy.deepcopy(actor) if len(precs) > 1 else actor).cast_frozen_(torch.bfloat16)
     compile_info = {"enabled": False}
     if args.compile:
-        from torchrl_lamo._utils.compile import compile_policy
+        from torchrl_lamo.utils import compile_policy
 
         for a in dict.fromkeys(actors.values()):
             compile_info = dict(compile_policy(a, mode=args.compile_mode, backend=args.compile_backend))

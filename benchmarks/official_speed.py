@@ -186,7 +186,7 @@ class OursStep:
     def info(self) -> dict:
         import resource
 
-        from torchrl_lamo._utils.runtime import versions
+        from torchrl_lamo.utils import versions
 
         out = {"python": sys.version.split()[0], "executable": sys.executable, "versions": versions(),
                "torch_threads": self.torch.get_num_threads(), "rows": {}}

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import _common as C  # noqa: E402
 
-from torchrl_lamo._utils.io import atomic_write_bytes  # noqa: E402
+from torchrl_lamo.utils import atomic_write_bytes  # noqa: E402
 
 ROOT = C.ROOT
 PRECISIONS = ("fp32", "bf16")

@@ -19,7 +19,7 @@ from pathlib import Path
 import torch
 from tensordict import TensorDict
 
-from torchrl_lamo._utils.io import atomic_write_json
+from torchrl_lamo.utils import atomic_write_json
 from torchrl_lamo.datasets import LaMoReplayBuffer
 
 

@@ -396,7 +396,7 @@ def write_markdown(result: dict, path: Path) -> None:
                          f"{(r.get('train_wall_time_s') or 0):.0f} | {(r.get('script_wall_time_s') or 0):.0f} | "
                          f"{r.get('train_steps')} |")
     lines.append("")
-    from torchrl_lamo._utils.io import atomic_write_bytes
+    from torchrl_lamo.utils import atomic_write_bytes
 
     atomic_write_bytes(path, "\n".join(lines).encode())
 

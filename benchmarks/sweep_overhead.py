@@ -34,7 +34,7 @@ def _cell(argv: list[str]) -> None:
     for flag in ("--preset", "--env", "--ratio", "--seed", "--out", "--resume"):
         p.add_argument(flag)
     args, _ = p.parse_known_args(argv)
-    from torchrl_lamo._utils.io import atomic_write_json
+    from torchrl_lamo.utils import atomic_write_json
 
     out = Path(args.out or args.resume)
     out.mkdir(parents=True, exist_ok=True)

@@ -66,7 +66,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _common as C  # noqa: E402
 
-from torchrl_lamo._utils.precision import PRECISION_CHOICES, autocast  # noqa: E402
+from torchrl_lamo.utils import PRECISION_CHOICES, autocast  # noqa: E402
 
 ALL_ROWS = ["lamo-gpt2-lm", "lamo-gpt2", "lamo-smollm2", "lamo-smollm2-lm", "lamo-smollm2-shape",
             "lamo-smollm2-shape-lm", "dt-paper", "torchrl-dt", "torchrl-dt-default"]
@@ -250,7 +250,7 @@ def _adamw_step_times(row: _Row, device, reps: int) -> dict:
 def _compile_rows(rows: dict, args) -> dict:
     """``torch.compile`` each distinct LaMo row module (``compile_policy``: ``LaMoActor.predict``
     as one graph; the language path stays eager); other rows stay eager."""
-    from torchrl_lamo._utils.compile import compile_policy
+    from torchrl_lamo.utils import compile_policy
 
     info = {}
     for r in dict.fromkeys(rows.values()):

@@ -25,7 +25,7 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 from dataclasses import dataclass, field  # noqa: E402
 
-from torchrl_lamo._utils.runtime import cuda_present  # noqa: E402
+from torchrl_lamo.utils import cuda_present  # noqa: E402
 from torchrl_lamo.trainer.config import BaseConfig, UsageError, cli, parse_config  # noqa: E402
 
 

@@ -31,7 +31,7 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 from dataclasses import dataclass, field  # noqa: E402
 from typing import Literal  # noqa: E402
 
-from torchrl_lamo._utils.runtime import cuda_present  # noqa: E402
+from torchrl_lamo.utils import cuda_present  # noqa: E402
 from torchrl_lamo.trainer.config import (BaseConfig, UsageError, cli, paper_backbone, paper_task_row,  # noqa: E402
                                          parse_config)
 
@@ -137,7 +137,7 @@ class Config(BaseConfig):
 
 def _lm_info(name: str):
     """The backbone's facts from its config (cached: validation asks several times)."""
-    from torchrl_lamo._utils.lm_info import BackboneNotFound, OFFLINE_NAMES, describe_backbone
+    from torchrl_lamo.utils import BackboneNotFound, OFFLINE_NAMES, describe_backbone
 
     if name not in _LM_INFO:
         try:
@@ -237,9 +237,9 @@ def main(argv=None) -> dict:
     import torch
 
     from torchrl_lamo import LaMoActor, LaMoConfig, LaMoLoss
-    from torchrl_lamo._utils.distributed import per_rank
+    from torchrl_lamo.utils import per_rank
     from torchrl_lamo.objectives.alignment import alignment_anneal
-    from torchrl_lamo._utils.seeds import language_seed
+    from torchrl_lamo.utils import language_seed
     from torchrl_lamo.trainer.loop import GeneratorState
     from torchrl_lamo.trainer.optim import make_optimizer, warmup_constant
     from torchrl_lamo.trainer.session import OfflineSession

@@ -31,7 +31,7 @@ from dataclasses import dataclass, field  # noqa: E402
 from pathlib import Path  # noqa: E402
 from typing import Literal  # noqa: E402
 
-from torchrl_lamo._utils.runtime import cuda_present  # noqa: E402
+from torchrl_lamo.utils import cuda_present  # noqa: E402
 from torchrl_lamo.trainer.config import BaseConfig, UsageError, cli, parse_config  # noqa: E402
 
 
@@ -382,12 +382,12 @@ def _stochastic_actor(cfg: Config, data, task):
     import dataclasses
 
     from torchrl_lamo import LaMoActor, LaMoConfig
-    from torchrl_lamo.modules.actor import _config_from_run, _read_run
+    from torchrl_lamo.modules.actor import read_run
 
     if cfg.init_from:
         try:
-            run_cfg, weights = _read_run(Path(cfg.init_from))
-            lcfg = dataclasses.replace(_config_from_run(Path(cfg.init_from), run_cfg, weights), stochastic=True)
+            run_config, weights = read_run(cfg.init_from)
+            lcfg = dataclasses.replace(run_config, stochastic=True)
         except (OSError, ValueError) as err:
             raise UsageError(f"--init-from {cfg.init_from}: {err}") from None
         if (lcfg.obs_dim, lcfg.act_dim) != (data.obs_dim, data.act_dim):

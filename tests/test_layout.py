@@ -2,9 +2,12 @@
 
 Order (lowest first): _utils < functional < envs < modules < objectives < datasets < evaluation < trainer < sweep.
 The package root (``torchrl_lamo/__init__.py``) re-exports lazily and is exempt.
+Outside the package (examples, benchmarks, the code blocks of the docs) only public names are
+imported: no ``torchrl_lamo._utils`` (its public home is ``torchrl_lamo.utils``), no ``_name``.
 """
 
 import ast
+import re
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1] / "torchrl_lamo"
@@ -92,3 +95,51 @@ def test_no_import_cycles_between_modules():
 def test_every_part_has_a_package():
     for part in ORDER:
         assert (ROOT / part / "__init__.py").exists(), part
+
+
+# ---------------------------------------------------------------------- users' side of the package
+REPO = ROOT.parent
+_CODE_BLOCK = re.compile(r"```[^\n]*\n(.*?)```", re.S)
+_IMPORT_LINE = re.compile(r"(?:^|[;\s\"'])(?:from[ \t]+(torchrl_lamo[\w.]*)[ \t]+import[ \t]+(\([^)]*\)|[\w \t,*]+)"
+                          r"|import[ \t]+(torchrl_lamo[\w.]*))")
+
+
+def _private_parts(module: str, names=()) -> list[str]:
+    parts = module.split(".")[1:]
+    bad = [module] if any(p.startswith("_") for p in parts) else []
+    return bad + [f"{module}.{n}" for n in names if n.startswith("_")]
+
+
+def _outside_imports():
+    """``(file, module, names)`` of every torchrl_lamo import outside the package."""
+    for folder in ("examples", "benchmarks"):
+        for path in sorted((REPO / folder).rglob("*.py")):
+            for node in ast.walk(ast.parse(path.read_text())):
+                if isinstance(node, ast.ImportFrom) and not node.level and (node.module or "").startswith("torchrl_lamo"):
+                    yield path, node.module, [a.name for a in node.names]
+                elif isinstance(node, ast.Import):
+                    for a in node.names:
+                        if a.name.startswith("torchrl_lamo"):
+                            yield path, a.name, []
+    docs = [*sorted((REPO / "docs").rglob("*.md")), REPO / "README.md", REPO / "CONTRIBUTING.md",
+            REPO / "benchmarks" / "README.md"]
+    for path in docs:
+        if not path.exists():
+            continue
+        for block in _CODE_BLOCK.findall(path.read_text()):
+            for m in _IMPORT_LINE.finditer(block):
+                names = [n.strip(" ()") for n in (m.group(2) or "").replace("\n", ",").split(",")]
+                yield path, m.group(1) or m.group(3), [n.split(" as ")[0].strip() for n in names if n.strip(" ()")]
+
+
+def test_nothing_outside_the_package_imports_a_private_name():
+    bad = [f"{path.relative_to(REPO)}: {name}" for path, module, names in _outside_imports()
+           for name in _private_parts(module, names)]
+    assert not bad, "import these through a public module (torchrl_lamo.utils for _utils):\n" + "\n".join(bad)
+
+
+def test_the_private_import_check_sees_code_blocks():
+    block = "```python\nfrom torchrl_lamo._utils.io import to_json\nfrom torchrl_lamo.modules.actor import _read_run\n```"
+    found = [(m.group(1) or m.group(3), m.group(2)) for b in _CODE_BLOCK.findall(block) for m in _IMPORT_LINE.finditer(b)]
+    assert [_private_parts(mod, [n.strip() for n in names.split(",")]) for mod, names in found] == [
+        ["torchrl_lamo._utils.io"], ["torchrl_lamo.modules.actor._read_run"]]

@@ -43,7 +43,7 @@ from .tokens import (
 )
 
 __all__ = ["LaMoConfig", "LaMoNetwork", "LaMoActor", "ResidualMLPEmbedding", "MLPActionHead",
-           "make_probabilistic_actor", "find_lamo_network"]
+           "make_probabilistic_actor", "find_lamo_network", "read_run"]
 
 
 @dataclass
@@ -421,8 +421,8 @@ class LaMoActor(TensorDictModuleBase, LaMoNetwork):
         (``obs_loc``/``obs_scale``, ``return_scale``, context length) are in ``results.json``
         under ``dataset`` (see :class:`~torchrl_lamo.LaMoInferenceWrapper`).
         """
-        cfg, weights = _read_run(Path(run_dir))
-        actor = cls(_config_from_run(Path(run_dir), cfg, weights), **keys)
+        config, weights = read_run(run_dir)
+        actor = cls(config, **keys)
         actor.load_trainable_state_dict(weights)
         return actor.to(device).eval()
 
@@ -507,6 +507,14 @@ def _is_run_folder(path) -> bool:
         return p.is_dir() and not (p / "config.json").exists() and any((p / f).exists() for f in _RUN_FILES)
     except (TypeError, OSError):
         return False
+
+
+def read_run(run_dir) -> tuple[LaMoConfig, dict[str, torch.Tensor]]:
+    """The actor config and the trainable weights of a run folder (what :meth:`LaMoActor.from_run`
+    builds from; ``examples/online_lamo.py --init-from`` changes the config before building)."""
+    run_dir = Path(run_dir)
+    cfg, weights = _read_run(run_dir)
+    return _config_from_run(run_dir, cfg, weights), weights
 
 
 def _read_run(run_dir: Path) -> tuple[dict, dict[str, torch.Tensor]]:
