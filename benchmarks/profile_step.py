@@ -469,7 +469,7 @@ def _explain(actor, B, K, train=True) -> dict:
 
 
 def compile_part(B, K, reps: int, profile_steps: int, explain_gpt2: bool) -> dict:
-    from torchrl_lamo._utils.compile import compile_policy
+    from torchrl_lamo.utils import compile_policy
 
     out = {"explain_smol_train": _explain(Row("smol", B, K).actor, B, K, True)}
     if explain_gpt2:
