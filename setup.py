@@ -8,7 +8,7 @@ setup(
     long_description=open("README.md", encoding="utf-8").read(),
     long_description_content_type="text/markdown",
     packages=find_packages(include=["torchrl_lamo", "torchrl_lamo.*"]),
-    package_data={"torchrl_lamo": ["datasets/policies/*", "envs/assets/*.xml"]},
+    package_data={"torchrl_lamo": ["data_making/policies/*", "envs/assets/*.xml"]},
     python_requires=">=3.10",
     install_requires=[
         # torch>=2.4 so that the CPU wheel torch==2.13.0 satisfies the range.

@@ -24,7 +24,7 @@ import torch
 from tensordict import TensorDict
 
 from torchrl_lamo._utils.io import atomic_write_json
-from torchrl_lamo.datasets.frames import FrameDataset, FrameReplayBuffer
+from torchrl_lamo.datasets.frame_buffer import FrameDataset, FrameReplayBuffer
 
 
 def synthetic(folder: Path, transitions: int, ep_len: int = 1500, seed: int = 0) -> FrameDataset:

@@ -122,7 +122,7 @@ def make_smoke_dataset(root: Path, task: str = "hopper", n_episodes: int = 12, s
         return path
     import minari
 
-    from torchrl_lamo.datasets.generate import using_minari_root
+    from torchrl_lamo.data_making import using_minari_root
 
     rng = np.random.default_rng(seed)
     eps = []

@@ -39,7 +39,7 @@ def rollout_episodes(limits=(6, 40, 9, 25, 3, 60, 12, 18), seed=0, scale=0.3):
 def write_dataset(root, episodes, dataset_id=DATASET_ID):
     import minari
 
-    from torchrl_lamo.datasets.generate import using_minari_root
+    from torchrl_lamo.data_making.generate import using_minari_root
 
     with using_minari_root(root):
         with warnings.catch_warnings():

@@ -26,7 +26,7 @@ DATASET_ID = "torchrl_lamo/breakout/medium-2k-seed0-v0"
 def atari_root(tmp_path_factory):
     """A generated 2,000-transition breakout-medium (2 episodes) as the module's data and cache roots."""
     from _tiny_minari import using_data_roots
-    from torchrl_lamo.datasets.generate import generate_dataset
+    from torchrl_lamo.data_making.generate import generate_dataset
 
     root = tmp_path_factory.mktemp("minari_atari")
     with using_data_roots(root):
@@ -62,7 +62,7 @@ def _episodes(did):
 
 
 def test_generated_dataset_reads_back_through_minari(atari_root):
-    from torchrl_lamo.datasets.frames import load_frame_dataset
+    from torchrl_lamo.datasets.frame_buffer import load_frame_dataset
 
     eps = _episodes(DATASET_ID)
     assert sum(len(e.rewards) for e in eps) >= 2000
@@ -91,7 +91,7 @@ def test_generated_dataset_reads_back_through_minari(atari_root):
 def test_frame_stacks_at_sampling_equal_the_env_stacks(atari_root):
     """Replaying each episode from its seed and actions in the evaluation env (4 stacked frames)
     gives exactly the stacks the sampler builds, at every sampled step; padding is zero."""
-    from torchrl_lamo.datasets.frames import FrameReplayBuffer
+    from torchrl_lamo.datasets.frame_buffer import FrameReplayBuffer
 
     rb = FrameReplayBuffer(DATASET_ID, context_len=30, batch_size=64, seed=1)
     batch, info = rb.sample(return_info=True)
@@ -206,8 +206,8 @@ def test_minari_rgb_atari_frames_are_converted(tmp_path, monkeypatch):
     from minari.data_collector import EpisodeBuffer
 
     from torchrl_lamo.datasets.errors import DatasetNotFoundError
-    from torchrl_lamo.datasets.frames import FrameReplayBuffer
-    from torchrl_lamo.datasets.generate import using_minari_root
+    from torchrl_lamo.datasets.frame_buffer import FrameReplayBuffer
+    from torchrl_lamo.data_making.generate import using_minari_root
     from torchrl_lamo.envs.atari import register_ale
 
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
@@ -286,7 +286,7 @@ def _qbert_jump(env, action, decode):
 def test_qbert_ram_decoding_follows_the_env():
     """From the top, down-right, down-left, down-left, up-right land on the expected cubes (the
     decoded position), and each first landing flips that cube's colour byte (+25)."""
-    from torchrl_lamo.datasets.atari import qbert_decode
+    from torchrl_lamo.data_making.atari_controllers import qbert_decode
 
     env = make_atari_env("qbert", frame_stack=1, noop_max=0)
     env.reset(seed=0)
@@ -330,7 +330,7 @@ def _qbert_return(policy, seed, steps):
 def test_qbert_controller_beats_a_random_policy():
     """With epsilon 0 the controller clears the first round (21 cubes, +3,100 bonus) within 600
     steps; uniformly random actions mostly jump off the pyramid."""
-    from torchrl_lamo.datasets.atari import get_controller
+    from torchrl_lamo.data_making.atari_controllers import get_controller
 
     ctrl_rets, rand_rets = [], []
     for seed in (0, 1):
@@ -342,7 +342,7 @@ def test_qbert_controller_beats_a_random_policy():
     assert min(ctrl_rets) >= 21 * 25 + 3100, ctrl_rets
     assert max(rand_rets) < 1000, rand_rets
     # the card holds the controller's settings as committed
-    from torchrl_lamo.datasets.atari import CONTROLLERS, load_controller_card
+    from torchrl_lamo.data_making.atari_controllers import CONTROLLERS, load_controller_card
 
     card = load_controller_card("qbert")
     assert card["controller"]["epsilon"] == CONTROLLERS["qbert"].epsilon
@@ -356,9 +356,9 @@ def test_generated_qbert_dataset_reads_back_through_minari(tmp_path):
     import minari
 
     from _tiny_minari import using_data_roots
-    from torchrl_lamo.datasets.atari import episode_rng, get_controller, run_episode
-    from torchrl_lamo.datasets.frames import load_frame_dataset
-    from torchrl_lamo.datasets.generate import generate_dataset
+    from torchrl_lamo.data_making.atari_controllers import episode_rng, get_controller, run_episode
+    from torchrl_lamo.datasets.frame_buffer import load_frame_dataset
+    from torchrl_lamo.data_making.generate import generate_dataset
 
     did = "torchrl_lamo/qbert/medium-1-seed0-v0"
     with using_data_roots(tmp_path):

@@ -25,10 +25,11 @@ from torchrl_lamo.datasets import (
     generated_dataset_id,
     load_minari_tensordict,
 )
-from torchrl_lamo.datasets.behavior import make_actor_net
+from torchrl_lamo.data_making.behaviour import make_actor_net
 
 PKG = Path(datasets.__file__).resolve().parent
-SOURCES = sorted(PKG.glob("*.py"))
+MAKING = PKG.parent / "data_making"
+SOURCES = sorted([*PKG.glob("*.py"), *MAKING.glob("*.py")])
 
 
 @pytest.fixture
@@ -81,9 +82,10 @@ def _check_message(err: BaseException, *needles) -> None:
 
 def test_import_is_light_and_sac_is_lazy():
     code = ("import sys, torchrl_lamo.datasets as d; "
-            "assert 'torchrl_lamo.datasets.behavior' not in sys.modules, 'SAC module imported eagerly'; "
+            "assert 'torchrl_lamo.data_making.behaviour' not in sys.modules, 'SAC module imported eagerly'; "
+            "assert 'torchrl_lamo.data_making' not in sys.modules, 'the reader imported the maker'; "
             "assert 'torchrl.objectives' not in sys.modules and 'torchrl.collectors' not in sys.modules; "
-            "f = d.train_policy; assert 'torchrl_lamo.datasets.behavior' in sys.modules; "
+            "f = d.train_policy; assert 'torchrl_lamo.data_making.behaviour' in sys.modules; "
             "from torchrl_lamo.datasets import BatchedPolicy, evaluate_policy, load_policy, policy_path; "
             "assert not hasattr(d, 'TrajectoryDataset')")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
@@ -91,7 +93,7 @@ def test_import_is_light_and_sac_is_lazy():
 
 
 def test_behaviour_module_does_not_import_the_trainer():
-    tree = ast.parse((PKG / "behavior.py").read_text())
+    tree = ast.parse((MAKING / "behaviour.py").read_text())
     mods = {(n.module or "", n.level) for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)}
     assert not [m for m, lvl in mods if m.split(".")[0] in ("training", "trainer") and lvl >= 2]
     assert ("_utils.rng", 2) in mods
@@ -136,9 +138,9 @@ def test_behaviour_seed_streams_are_disjoint():
 
 
 def test_sac_trainer_uses_the_seed_plan(tmp_path, monkeypatch):
-    from torchrl_lamo.datasets import behavior
+    from torchrl_lamo.data_making import behaviour as behavior
 
-    src = (PKG / "behavior.py").read_text()
+    src = (MAKING / "behaviour.py").read_text()
     assert not re.search(r"\b[1-5]0_000\s*\+\s*seed", src), "magic seed offsets left in behavior.py"
     calls = []
 
@@ -170,7 +172,7 @@ def test_generated_dataset_ids():
 
 
 def test_cli_generate_small_dataset_takes_a_sized_id(roots, random_policy, capsys):
-    from torchrl_lamo.datasets.__main__ import main
+    from torchrl_lamo.data_making.cli import main
 
     rc = main(["generate", "hopper-medium", "--transitions", "120", "--seed", "1", "--policy", str(random_policy),
                "--num-envs", "2"])
@@ -184,7 +186,7 @@ def test_cli_generate_small_dataset_takes_a_sized_id(roots, random_policy, capsy
 @pytest.fixture
 def small_generator(monkeypatch, random_policy):
     """generate_dataset with a random policy and 2 envs (fast), counting its calls."""
-    from torchrl_lamo.datasets import generate
+    from torchrl_lamo.data_making import generate
 
     real, calls = generate.generate_dataset, []
 
@@ -282,7 +284,7 @@ def test_damaged_memmap_cache(tiny, tmp_path, how):
 
 @pytest.mark.parametrize("how", DAMAGE + ("other-tensors",))
 def test_damaged_behaviour_policy(tmp_path, how):
-    from torchrl_lamo.datasets.behavior import load_policy, policy_path
+    from torchrl_lamo.data_making.behaviour import load_policy, policy_path
 
     st = tmp_path / "hopper-medium.safetensors"
     if how == "other-tensors":
@@ -300,7 +302,7 @@ def test_damaged_behaviour_policy(tmp_path, how):
 def test_non_finite_behaviour_policy(tmp_path):
     from safetensors.torch import save_file
 
-    from torchrl_lamo.datasets.behavior import load_policy
+    from torchrl_lamo.data_making.behaviour import load_policy
 
     net = make_actor_net(11, 3)
     sd = {k: v.clone() for k, v in net.state_dict().items()}
@@ -313,7 +315,7 @@ def test_non_finite_behaviour_policy(tmp_path):
 
 @pytest.mark.parametrize("how", DAMAGE + ("not-an-object",))
 def test_damaged_policy_card(tmp_path, how):
-    from torchrl_lamo.datasets.behavior import load_policy_card, policy_path
+    from torchrl_lamo.data_making.behaviour import load_policy_card, policy_path
 
     card = tmp_path / "hopper-medium.json"
     card.write_bytes(policy_path("hopper")[1].read_bytes())
@@ -329,7 +331,7 @@ def test_damaged_policy_card(tmp_path, how):
 
 @pytest.mark.parametrize("how", DAMAGE + ("hostile", "not-a-checkpoint"))
 def test_damaged_sac_checkpoint(tmp_path, how):
-    from torchrl_lamo.datasets.behavior import train_policy
+    from torchrl_lamo.data_making.behaviour import train_policy
 
     work = tmp_path / "work"
     work.mkdir()

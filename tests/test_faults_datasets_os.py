@@ -164,7 +164,7 @@ def _size(path) -> int:
 
 def _no_collection(monkeypatch):
     """Make any collection an error: what must be refused before it starts fails the test loudly."""
-    import torchrl_lamo.datasets.generate as gen
+    import torchrl_lamo.data_making.generate as gen
 
     def collect(*a, **k):
         raise AssertionError("collection started before the root was checked")
@@ -175,7 +175,7 @@ def _no_collection(monkeypatch):
 # ---------------------------------------------------------------------- 1. unwritable Minari root: before any work
 @pytest.mark.parametrize("layout", ["file", "under-file"])
 def test_generate_into_a_file_root_refused_before_collecting(roots, tmp_path, monkeypatch, capsys, layout):
-    from torchrl_lamo.datasets.__main__ import main
+    from torchrl_lamo.data_making.cli import main
 
     _no_collection(monkeypatch)
     f = tmp_path / "afile"
@@ -188,7 +188,7 @@ def test_generate_into_a_file_root_refused_before_collecting(roots, tmp_path, mo
 
 
 def test_minari_root_env_a_file_refused_before_collecting(roots, tmp_path, monkeypatch, capsys):
-    from torchrl_lamo.datasets.__main__ import main
+    from torchrl_lamo.data_making.cli import main
 
     _no_collection(monkeypatch)
     f = tmp_path / "afile"
@@ -288,7 +288,7 @@ def test_two_loaders_build_one_cache(roots, tiny, monkeypatch):
                                         (["--workers", "-1"], "--workers"), (["--transitions", "0"], "--transitions"),
                                         (["--seed", "-1"], "--seed")])
 def test_bad_generate_args_one_line_before_work(roots, monkeypatch, capsys, args, flag):
-    from torchrl_lamo.datasets.__main__ import main
+    from torchrl_lamo.data_making.cli import main
 
     _no_collection(monkeypatch)
     try:
@@ -350,7 +350,7 @@ def _together(n: int, argv_of, env, logdir: Path, run: str = "module") -> list[t
                     "runpy.run_module('torchrl_lamo.datasets', run_name='__main__', alter_sys=True)"
         else:
             start = f"import runpy; sys.argv = {[run, *argv]!r}; runpy.run_path({run!r}, run_name='__main__')"
-        code = ("import os, sys, time; import torchrl_lamo.datasets.generate, torchrl_lamo.datasets.frames\n"
+        code = ("import os, sys, time; import torchrl_lamo.data_making.generate, torchrl_lamo.datasets.frame_buffer\n"
                 f"while not os.path.exists({str(go)!r}): time.sleep(0.02)\n" + start)
         log = logdir / f"p{i}"
         procs.append((_start([sys.executable, "-c", code], env, log), log))
@@ -398,7 +398,7 @@ def test_two_trainers_generating_one_dataset_at_once(roots, tmp_path):
 
 def test_appeared_dataset_of_another_generation_is_refused(roots, tmp_path, monkeypatch):
     """A dataset that appears under the id while waiting, but from another policy, is not taken as ours."""
-    from torchrl_lamo.datasets import generate as gen
+    from torchrl_lamo.data_making import generate as gen
     from torchrl_lamo.datasets.errors import DatasetExistsError
 
     minari, _ = roots

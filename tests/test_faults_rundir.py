@@ -71,7 +71,7 @@ def _write(root: Path, dataset_id: str, env_id: str, *, record_env: bool, seed: 
     only its spaces are recorded, no env id (as a dataset converted by hand)."""
     import minari
 
-    from torchrl_lamo.datasets.generate import using_minari_root
+    from torchrl_lamo.data_making.generate import using_minari_root
 
     episodes, (obs_space, act_space) = _episodes(env_id, limits, seed)
     where = {"env": env_id} if record_env else {"observation_space": obs_space, "action_space": act_space}

@@ -5,8 +5,8 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from torchrl_lamo.datasets.behavior import load_policy
-from torchrl_lamo.datasets.generate import collect_episodes
+from torchrl_lamo.data_making.behaviour import load_policy
+from torchrl_lamo.data_making.generate import collect_episodes
 
 
 def _plain_loop(policy, env_id, transitions, seed, num_envs):

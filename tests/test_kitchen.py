@@ -144,7 +144,7 @@ def test_task_rows_follow_the_paper():
 
 def test_scripted_controller_completes_the_four_subtasks():
     """Reset seeds 0 and 1: microwave, kettle, light switch and slide cabinet, all done in the real env."""
-    from torchrl_lamo.datasets.kitchen import SCRIPTED_SUBTASKS, evaluate_controller
+    from torchrl_lamo.data_making.kitchen_controller import SCRIPTED_SUBTASKS, evaluate_controller
 
     assert set(SCRIPTED_SUBTASKS) == set(KITCHEN_TASKS)
     ev = evaluate_controller(episodes=2, seed=0)
@@ -155,7 +155,7 @@ def test_scripted_controller_completes_the_four_subtasks():
 @pytest.fixture(scope="module")
 def scripted(tmp_path_factory):
     """kitchen-partial's generator, 3 episodes (plans of 1, 3 and 4 subtasks), under a sized id."""
-    from torchrl_lamo.datasets.generate import generate_dataset
+    from torchrl_lamo.data_making.generate import generate_dataset
 
     root = tmp_path_factory.mktemp("minari")
     return root, generate_dataset("kitchen-partial", transitions=600, seed=0, out=root, progress=False)
@@ -179,7 +179,7 @@ def test_generated_data_reads_back_and_replays_in_the_env(scripted, monkeypatch)
     np.testing.assert_array_equal(td["action"].numpy(), np.concatenate([e.actions for e in episodes]))
     np.testing.assert_array_equal(td["next", "reward"].numpy().ravel(),
                                   np.concatenate([e.rewards for e in episodes]).astype(np.float32))
-    from torchrl_lamo.datasets.kitchen import episode_subtasks, make_recording_env
+    from torchrl_lamo.data_making.kitchen_controller import episode_subtasks, make_recording_env
 
     env = make_recording_env()
     for ep in episodes:  # the D4RL layout, and a plain replay of the actions gives the same episode
@@ -204,7 +204,8 @@ def test_resolution_order_and_the_one_line_error(scripted, monkeypatch):
     import shutil
 
     from torchrl_lamo.datasets import LaMoReplayBuffer
-    from torchrl_lamo.datasets.resolve import DatasetNotFoundError, ensure_dataset, resolve_dataset
+    from torchrl_lamo.data_making import ensure_dataset
+    from torchrl_lamo.datasets.resolve import DatasetNotFoundError, resolve_dataset
     from torchrl_lamo.envs import get_task
 
     root, path = scripted
@@ -241,8 +242,8 @@ def test_resolution_order_and_the_one_line_error(scripted, monkeypatch):
 def test_generation_refuses_to_overwrite_and_complete_and_mixed_mixes(scripted):
     import minari
 
-    from torchrl_lamo.datasets.generate import generate_dataset, using_minari_root
-    from torchrl_lamo.datasets.kitchen import FULL_PLAN_PROBABILITY, episode_subtasks
+    from torchrl_lamo.data_making.generate import generate_dataset, using_minari_root
+    from torchrl_lamo.data_making.kitchen_controller import FULL_PLAN_PROBABILITY, episode_subtasks
 
     root, path = scripted
     with pytest.raises(FileExistsError, match="left untouched"):

@@ -1,14 +1,20 @@
-"""The package layout rule: each part imports only the parts below it, and no module cycle.
+"""The package layout rule: each part imports only the parts below it, and no file imports
+itself through other files (no cycle, function-level imports included).
 
-Order (lowest first): _utils < envs < modules < objectives < datasets < evaluation < trainer < sweep.
-The package root (``torchrl_lamo/__init__.py``) re-exports lazily and is exempt.
+Order (lowest first):
+_utils < envs < modules < objectives < datasets < data_making < evaluation < trainer < sweep.
+``datasets`` reads data; ``data_making`` (behaviour policies, controllers, generation) makes it
+and sits above the reader, so reading never generates. The package root
+(``torchrl_lamo/__init__.py``) re-exports lazily and is exempt; a part's ``__main__.py`` is an
+entry point that nothing imports, so it may call any part (``python -m torchrl_lamo.datasets``
+runs the making part's command line).
 """
 
 import ast
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1] / "torchrl_lamo"
-ORDER = ["_utils", "envs", "modules", "objectives", "datasets", "evaluation", "trainer", "sweep"]
+ORDER = ["_utils", "envs", "modules", "objectives", "datasets", "data_making", "evaluation", "trainer", "sweep"]
 
 
 def _modules():
@@ -52,7 +58,7 @@ def test_parts_import_only_downwards():
     bad = []
     for name, path, is_pkg in _modules():
         own = _part(name)
-        if own is None:
+        if own is None or name.endswith(".__main__"):
             continue
         for imp in _imports(name, path, is_pkg):
             if imp == "torchrl_lamo" or (imp.count(".") == 1 and imp.split(".")[1] not in ORDER):
@@ -64,29 +70,94 @@ def test_parts_import_only_downwards():
     assert not bad, "\n".join(bad)
 
 
-def test_no_import_cycles_between_modules():
+def _import_graph() -> dict[str, set[str]]:
+    """File-level import graph of the package: module -> the package modules it imports.
+
+    Every import counts, at any depth of the file (function-level imports run too, and a cycle
+    that only closes at call time is still a cycle between the files). Importing ``a.b.c`` runs
+    ``a/__init__.py`` and ``a/b/__init__.py`` first, so those are edges too, except a module's
+    own enclosing packages (they are already running when it is imported).
+    """
     known = {name for name, _, _ in _modules()}
     graph = {}
     for name, path, is_pkg in _modules():
-        graph[name] = {i for i in _imports(name, path, is_pkg) if i in known and i != name
-                       and not name.startswith(i + ".")}  # a module may import its own package
-    state, cycles = {}, []
+        edges = set()
+        for imp in _imports(name, path, is_pkg):
+            parts = imp.split(".")
+            for k in range(1, len(parts) + 1):
+                target = ".".join(parts[:k])
+                enclosing = name == target or name.startswith(target + ".")
+                if target in known and not enclosing:
+                    edges.add(target)
+        graph[name] = edges
+    return graph
 
-    def visit(node, stack):
-        state[node] = "active"
-        for nxt in sorted(graph[node]):
-            if state.get(nxt) == "active":
-                cycles.append(" -> ".join(stack[stack.index(nxt):] + [nxt]) if nxt in stack else f"{node}->{nxt}")
-            elif nxt not in state:
-                visit(nxt, stack + [nxt])
-        state[node] = "done"
 
-    for n in sorted(graph):
-        if n not in state:
-            visit(n, [n])
-    # Package __init__ files that re-export their own submodules form trivial back-edges; ignore those.
-    real = [c for c in cycles if not all(p.startswith(c.split(" -> ")[0].rsplit(".", 1)[0]) for p in c.split(" -> "))]
-    assert not real, "\n".join(real)
+def _cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """The strongly connected components with more than one module (Tarjan)."""
+    index, low, on_stack, stack, found = {}, {}, set(), [], []
+
+    def visit(v):
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on_stack.add(v)
+        for w in sorted(graph[v]):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on_stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            comp = []
+            while True:
+                w = stack.pop()
+                on_stack.discard(w)
+                comp.append(w)
+                if w == v:
+                    break
+            if len(comp) > 1:
+                found.append(sorted(comp))
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return found
+
+
+def test_no_import_cycles_between_files():
+    cycles = _cycles(_import_graph())
+    assert not cycles, "import cycles between files:\n" + "\n".join(" <-> ".join(c) for c in cycles)
+
+
+def test_the_cycle_check_sees_function_level_and_package_edges():
+    graph = {"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}
+    assert _cycles(graph) == [["a", "b", "c"]]
+    g = _import_graph()
+    # a function-level import: ensure_dataset asks the generator (imported at module level), and
+    # the trainer's data module reaches the making part through the package __init__ as well
+    assert "torchrl_lamo.data_making.generate" in g["torchrl_lamo.data_making.ensure"]
+    assert "torchrl_lamo.datasets" in g["torchrl_lamo.data_making.generate"]  # the reader's __init__ runs first
+    assert "torchrl_lamo.data_making.atari_controllers" in g["torchrl_lamo.data_making.generate"]  # in a function
+
+
+def test_reading_never_imports_making():
+    """``datasets`` finds, loads and samples data; it never generates. Its modules import the
+    making part neither by statement (the layering above) nor by name (``importlib``), except the
+    package's compatibility map of making names (``_FROM_DATA_MAKING`` in its ``__init__``) and
+    the command-line entry point."""
+    bad = []
+    for path in sorted((ROOT / "datasets").glob("*.py")):
+        src = path.read_text()
+        if path.name == "__main__.py":
+            continue
+        if path.name == "__init__.py":
+            assert src.count("torchrl_lamo.data_making\")") == 1 and "_FROM_DATA_MAKING" in src
+            continue
+        if "import_module(" in src or "__import__(" in src:
+            bad.append(f"{path.name} imports a module by name")
+        if "generate_dataset(" in src:
+            bad.append(f"{path.name} calls the generator")
+    assert not bad, "\n".join(bad)
 
 
 def test_every_part_has_a_package():

@@ -152,8 +152,8 @@ def test_missing_dataset_error_names_the_generate_command():
 @pytest.fixture(scope="module")
 def tiny_dataset(tmp_path_factory):
     """300+ transitions from the committed behaviour policy (or a random policy without one)."""
-    from torchrl_lamo.datasets.behavior import POLICY_DIR, make_actor_net
-    from torchrl_lamo.datasets.generate import generate_dataset
+    from torchrl_lamo.data_making.behaviour import POLICY_DIR, make_actor_net
+    from torchrl_lamo.data_making.generate import generate_dataset
 
     policy_file = None
     if not (POLICY_DIR / "reacher2d-medium.safetensors").exists():
@@ -207,7 +207,7 @@ def test_generated_data_loads_into_the_replay_buffer(tiny_dataset):
 def test_committed_medium_policy():
     """The committed behaviour policy: its card says medium (~36 of 100), and it reaches the
     target far more often than a random policy (return ~0.4)."""
-    from torchrl_lamo.datasets.behavior import evaluate_policy, load_policy, load_policy_card, policy_path
+    from torchrl_lamo.data_making.behaviour import evaluate_policy, load_policy, load_policy_card, policy_path
 
     st, card_path = policy_path("reacher2d")
     if not st.exists():

@@ -24,7 +24,7 @@ def test_transitions_are_the_datasets_rows(data_root):
     import minari
 
     from torchrl_lamo.datasets import LaMoReplayBuffer, TransitionSampler, load_minari_tensordict, resolve_dataset
-    from torchrl_lamo.datasets.generate import using_minari_root
+    from torchrl_lamo.data_making.generate import using_minari_root
 
     rb = LaMoReplayBuffer("hopper-medium", ratio=0.5, seed=1, context_len=1, batch_size=8)
     ts = TransitionSampler(rb, batch_size=64, seed=3)

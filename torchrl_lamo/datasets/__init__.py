@@ -1,5 +1,10 @@
-"""Offline data for LaMo: D4RL-style MuJoCo datasets, ratio subsampling, DT segment
-sampling and the language corpus of the auxiliary loss.
+"""Reading offline data for LaMo: name resolution, verified Minari loading, ratio
+subsampling, DT segment sampling and the language corpus of the auxiliary loss.
+
+This part only reads: making data (behaviour policies, controllers, generation) is
+:mod:`torchrl_lamo.data_making`, the part above it. The making names below stay importable
+from here for existing code; they resolve on first use and none of the reading modules
+imports them.
 
 Public names:
 
@@ -12,39 +17,48 @@ Public names:
 * :class:`TransitionSampler`: single transitions (``observation``, ``action``, ``next``) of the
   buffer's kept trajectories, for the value-based baselines;
 * :func:`load_minari_tensordict`: verified Minari -> memory-mapped TensorDict loader;
-* :func:`resolve_dataset`, :func:`ensure_dataset`, :func:`generated_dataset_id`;
+* :func:`resolve_dataset`, :func:`generated_dataset_id`;
 * :func:`data_fingerprint`: a content hash of a buffer's kept data (pinned by a run, checked on resume);
 * errors: :class:`DatasetNotFoundError`, :class:`UnknownDatasetError`,
   :class:`DatasetCorruptError`, :class:`InvalidDataError`;
-* :func:`generate_dataset`, :func:`train_policy`, :func:`load_policy`, :func:`evaluate_policy`
-  (the SAC behaviour module is imported on first use of these names, not by
-  ``import torchrl_lamo.datasets``);
+* from :mod:`torchrl_lamo.data_making`: :func:`ensure_dataset`, :func:`generate_dataset`,
+  :func:`train_policy`, :func:`load_policy`, :func:`evaluate_policy` (imported on first use of
+  these names, not by ``import torchrl_lamo.datasets``);
 * :class:`LanguageCorpus`, :func:`smollm2_tokenizer`.
 
 Command line: ``python -m torchrl_lamo.datasets {generate,train-policy,info} ...``.
 """
-from .._utils.lazy import lazy_exports
+import importlib
+
 from .buffer import LaMoReplayBuffer, SegmentSampler, subsample_episodes
 from .corpus import LanguageCorpus, smollm2_tokenizer
 from .errors import DatasetCorruptError, DatasetNotFoundError, InvalidDataError, UnknownDatasetError
 from .fingerprint import data_fingerprint
-from .frames import FrameReplayBuffer, load_frame_dataset, make_replay_buffer
-from .generate import generate_dataset
+from .frame_buffer import FrameReplayBuffer, load_frame_dataset, make_replay_buffer
 from .loader import load_minari_tensordict
-from .resolve import ResolvedDataset, ensure_dataset, generated_dataset_id, minari_root, resolve_dataset
+from .resolve import ResolvedDataset, generated_dataset_id, minari_root, resolve_dataset
 from .transitions import TransitionSampler
 
-_LAZY = {  # the SAC behaviour module (torchrl objectives/collectors) loads on first use
-    "BatchedPolicy": "behavior",
-    "evaluate_policy": "behavior",
-    "load_policy": "behavior",
-    "load_policy_card": "behavior",
-    "policy_path": "behavior",
-    "train_policy": "behavior",
-}
+# Names of the making part that code imports from here. A name, not an import: the reading
+# modules never import torchrl_lamo.data_making (tests/test_layout.py), and this map resolves
+# on first use, so `import torchrl_lamo.datasets` loads no generator and no SAC code.
+_FROM_DATA_MAKING = frozenset({
+    "BatchedPolicy", "ensure_dataset", "evaluate_policy", "generate_dataset", "load_policy", "load_policy_card",
+    "policy_path", "train_policy",
+})
 
 
-__getattr__, __dir__ = lazy_exports(__name__, globals(), _LAZY)
+def __getattr__(name: str):
+    if name in _FROM_DATA_MAKING:
+        value = getattr(importlib.import_module("torchrl_lamo.data_making"), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(set(globals()) | _FROM_DATA_MAKING)
+
 
 __all__ = [
     "BatchedPolicy",

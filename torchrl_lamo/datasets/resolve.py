@@ -18,8 +18,9 @@ Generated datasets are named by :func:`generated_dataset_id`: the canonical
 seed 0, a sized id (``torchrl_lamo/<task>/medium-50k-seed0-v0``) for anything else, so a
 small or differently seeded dataset never takes the name later runs expect. The name
 ``"hopper-medium"`` resolves to the official or the canonical generated dataset only, never
-to a sized one (pass the sized id to use it). :func:`ensure_dataset` is the trainers' entry
-point: it resolves, and generates when asked to and allowed.
+to a sized one (pass the sized id to use it). Resolution only finds data: it
+never generates. The trainers' entry point that may generate missing data is
+:func:`torchrl_lamo.data_making.ensure_dataset`, in the making part above this one.
 
 Franka Kitchen (docs/kitchen.md) resolves per dataset name in the same order: ``"kitchen-partial"``
 (also ``"kitchen-partial-medium"``) -> the local ``D4RL/kitchen/partial-v2``, then the local scripted
@@ -31,7 +32,6 @@ from __future__ import annotations
 
 import os
 import re
-import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -44,7 +44,7 @@ __all__ = [
     "UnknownDatasetError",
     "ResolvedDataset",
     "resolve_dataset",
-    "ensure_dataset",
+    "is_minari_dir",
     "minari_root",
     "generated_dataset_id",
     "has_generator",
@@ -172,7 +172,7 @@ def remote_dataset_id(task: Task | str) -> str | None:
     return _task(task).minari_remote_id
 
 
-def _is_minari_dir(path: Path) -> bool:
+def is_minari_dir(path: Path) -> bool:
     return (path / "data" / "metadata.json").exists() or (path / "data" / "main_data.hdf5").exists()
 
 
@@ -242,7 +242,7 @@ def resolve_dataset(name: str | os.PathLike, allow_download: bool = True) -> Res
     """
     p = Path(name)
     if p.exists():
-        if not _is_minari_dir(p):
+        if not is_minari_dir(p):
             raise DatasetNotFoundError(
                 f"{p} exists but is not a Minari dataset directory (expected {p}/data/metadata.json "
                 "and data/main_data.hdf5); pass the folder that holds data/",
@@ -262,7 +262,7 @@ def resolve_dataset(name: str | os.PathLike, allow_download: bool = True) -> Res
         parsed = parse_generated_dataset_id(name)
         if not p.is_absolute() and not name.startswith("."):
             local = root / name
-            if _is_minari_dir(local):
+            if is_minari_dir(local):
                 return ResolvedDataset(local, name, _task_from_metadata(local), "local")
             searched.append(f"Minari id {name} under {root}")
             if allow_download and parsed is None:
@@ -285,7 +285,7 @@ def resolve_dataset(name: str | os.PathLike, allow_download: bool = True) -> Res
     for did, source in ((remote, "local"), (generated, "generated")):
         if did is None:
             continue
-        if _is_minari_dir(root / did):
+        if is_minari_dir(root / did):
             return ResolvedDataset(root / did, did, task, source)
         searched.append(str(root / did))
     if remote is None and task.is_atari:
@@ -301,61 +301,6 @@ def resolve_dataset(name: str | os.PathLike, allow_download: bool = True) -> Res
     else:
         searched.append("Minari remote (not tried: downloads disabled)")
     raise _not_found(name, searched, task)
-
-
-def ensure_dataset(name: str, *, task: Task | str, generate_transitions: int | None, data_seed: int = 0,
-                   progress: bool = True) -> tuple[str, bool, float]:
-    """Resolve ``name`` for the trainers, generating it when asked and allowed.
-
-    Returns ``(dataset, generated_now, generation_seconds)``: ``dataset`` is the name or
-    Minari id to load (``LaMoReplayBuffer(dataset, allow_download=False)``).
-
-    Generates (from the committed behaviour policy) only when all of these hold:
-    ``name`` is exactly the task's canonical name (``"<task>-medium"``) or one of that
-    task's generated ids (:func:`generated_dataset_id`), nothing resolves locally, and
-    ``generate_transitions`` is set (for a canonical name: the size to generate, written
-    under its own sized id unless it is the canonical 1M / seed 0; for an id: the id's own
-    size and seed are used). With ``generate_transitions=None`` the Minari remote is tried
-    instead. Anything else that does not resolve raises :class:`DatasetNotFoundError`
-    listing what was searched. A trainer that finds another process generating the same id waits
-    for it and uses its dataset (``generated_now`` False).
-    """
-    task = _task(task)
-    name = str(name)
-    canonical = name in (f"{task.name}-medium", *task.dataset_names)  # Kitchen: kitchen-partial(-medium)
-    parsed = parse_generated_dataset_id(name)
-    own_id = parsed is not None and parsed[0].name == task.name
-    generatable = bool(generate_transitions) and (canonical or own_id) and has_generator(task)
-    try:
-        resolve_dataset(name, allow_download=not generate_transitions)
-        return name, False, 0.0
-    except UnknownDatasetError:
-        raise
-    except DatasetNotFoundError as err:
-        if not generatable:
-            raise
-        searched = err.searched
-    if canonical:
-        n, seed = int(generate_transitions), int(data_seed)
-        target = generated_dataset_id(task, n, seed)
-    else:
-        _, n, seed = parsed
-        target = name
-    root = minari_root()
-    if _is_minari_dir(root / target):
-        return target, False, 0.0
-    from . import generate
-
-    print(f"Dataset {name!r} not found (searched: {'; '.join(searched)}): generating {target} ({n} transitions, "
-          f"seed {seed}) from the " + {"atari": "committed RAM controller", "kitchen": "scripted controller"}.get(
-              task.suite, "committed behaviour policy") + "...")
-    t0 = time.perf_counter()
-    # exist_ok: another trainer may be generating the same id right now; it is waited for and used
-    info: dict = {}
-    generate.generate_dataset(task.dataset_names[0], transitions=n, seed=seed, dataset_id=target, progress=progress,
-                              exist_ok=True, info=info)
-    generated = info.get("generated", True)
-    return target, generated, (time.perf_counter() - t0) if generated else 0.0
 
 
 def _try_download(dataset_id: str) -> bool:

@@ -21,8 +21,9 @@ import json
 from .._utils.errors import UsageError
 from ..datasets import LaMoReplayBuffer
 from ..datasets.fingerprint import data_fingerprint
-from ..datasets.frames import FrameReplayBuffer
-from ..datasets.resolve import ensure_dataset, resolve_dataset
+from ..datasets.frame_buffer import FrameReplayBuffer
+from ..data_making.ensure import ensure_dataset
+from ..datasets.resolve import resolve_dataset
 from ..envs.tasks import Task, get_task
 
 __all__ = ["load_offline_data", "small_data_warning", "env_dims", "DataChangedError", "DataMismatchError"]

@@ -391,7 +391,7 @@ def generate_atari_dataset(task: Task, transitions: int, seed: int, final: Path,
     import minari
 
     from ..envs.atari import ATARI_SETTINGS, make_atari_env
-    from .generate import using_minari_root
+    from .minari_writing import using_minari_root
 
     ctrl = get_controller(task, epsilon)
     env = make_atari_env(task, frame_stack=1)

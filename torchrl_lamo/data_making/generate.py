@@ -35,28 +35,15 @@ import torch
 
 from .._utils.runtime import num_threads
 from ..envs.tasks import Task, get_task
-from ._staging import move_into_place, remove_stale_staging, staging_dir
-from .errors import DataRootError
-from .resolve import generated_dataset_id, minari_root
+from ..datasets._staging import move_into_place, remove_stale_staging, staging_dir
+from ..datasets.errors import DataRootError
+from ..datasets.resolve import generated_dataset_id, minari_root
+from .minari_writing import using_minari_root
 
 if TYPE_CHECKING:  # the SAC module is imported only when a policy is needed
-    from .behavior import BatchedPolicy
+    from .behaviour import BatchedPolicy
 
 __all__ = ["generate_dataset", "collect_episodes", "using_minari_root", "check_data_root", "MAX_NUM_ENVS"]
-
-
-@contextmanager
-def using_minari_root(path: str | os.PathLike):
-    """Point Minari at another datasets root (``MINARI_DATASETS_PATH``) for a block; restored after."""
-    old = os.environ.get("MINARI_DATASETS_PATH")
-    os.environ["MINARI_DATASETS_PATH"] = str(path)
-    try:
-        yield
-    finally:
-        if old is None:
-            os.environ.pop("MINARI_DATASETS_PATH", None)
-        else:
-            os.environ["MINARI_DATASETS_PATH"] = old
 
 
 def collect_episodes(
@@ -167,7 +154,7 @@ def _root_fix(root: Path, out_given: bool) -> str:
 def check_data_root(root: str | os.PathLike, out_given: bool = False) -> None:
     """Raise :class:`DataRootError` (one line naming the root and the fix) if datasets cannot be
     written under ``root``: a file, under a file, read-only, no permission. Creates ``root``."""
-    from ._staging import write_problem
+    from ..datasets._staging import write_problem
 
     root = Path(root)
     problem = write_problem(root)
@@ -228,7 +215,7 @@ def _signals_raise(what: str):
     import signal
     import threading
 
-    from .errors import GenerationInterrupted
+    from ..datasets.errors import GenerationInterrupted
 
     def on_term(signum, frame):
         raise GenerationInterrupted(f"{signal.Signals(signum).name} while {what}", 128 + signum)
@@ -248,7 +235,7 @@ def _request(task: Task, seed: int, transitions: int, policy_file, num_envs: int
     """What a generation's data depend on, as its ``torchrl_lamo`` metadata records it."""
     if task.is_atari or task.is_kitchen:  # fixed controllers: the id (size, seed) says it all
         return {}
-    from .behavior import policy_path
+    from .behaviour import policy_path
 
     return {"seed": seed, "requested_transitions": transitions,
             "policy_file": str(policy_file or policy_path(task)[0].name), "num_envs": num_envs}
@@ -322,8 +309,8 @@ def _generate(name, transitions, seed, out, policy_file, num_envs, dataset_id, p
               exist_ok: bool = False) -> tuple[Path, bool]:
     """``generate_dataset``; returns ``(path, generated_now)``. ``exist_ok``: an existing dataset of
     the same generation is returned instead of raising ``FileExistsError``."""
-    from .errors import DatasetExistsError, reason
-    from .resolve import has_generator
+    from ..datasets.errors import DatasetExistsError, reason
+    from ..datasets.resolve import has_generator
 
     task: Task = get_task(name)
     if not has_generator(task):
@@ -345,14 +332,14 @@ def _generate(name, transitions, seed, out, policy_file, num_envs, dataset_id, p
         return existing, False
     policy = card = st_path = None
     if not (task.is_atari or task.is_kitchen):
-        from .behavior import load_policy, load_policy_card, policy_path
+        from .behaviour import load_policy, load_policy_card, policy_path
 
         policy = load_policy(task, policy_file)
         st_path, card_path = policy_path(task)
         card = load_policy_card(task) if policy_file is None and Path(card_path).exists() else {}
     check_data_root(root, out_given=out is not None)
     _check_free_space(root, task, transitions, policy, out_given=out is not None)
-    from ._staging import target_lock
+    from ..datasets._staging import target_lock
 
     def waiting(holder):
         _say(f"{_NOTE}: {holder} is generating {dataset_id} into {root}; waiting for it (Ctrl-C to stop)...")
@@ -381,7 +368,7 @@ def _generate(name, transitions, seed, out, policy_file, num_envs, dataset_id, p
 
 def _existing(final: Path, request: dict, exist_ok: bool, appeared: bool) -> Path | None:
     """``final`` if it exists and may be used; raises ``FileExistsError`` if it exists and may not."""
-    from .errors import DatasetExistsError
+    from ..datasets.errors import DatasetExistsError
 
     if not final.exists():
         return None
@@ -466,7 +453,7 @@ def _move_dataset(root: Path, tmp_root: Path, final: Path, dataset_id: str, keep
         if ns and ns not in list_local_namespaces():
             create_namespace(ns)
     if final.exists():  # a writer that does not take the lock (an older version, another tool)
-        from .errors import DatasetExistsError
+        from ..datasets.errors import DatasetExistsError
 
         differs = _differs(final, request)
         if differs is None:
@@ -483,7 +470,7 @@ def _move_dataset(root: Path, tmp_root: Path, final: Path, dataset_id: str, keep
 
 def _generate_atari(task: Task, transitions: int, seed: int, root: Path, final: Path, dataset_id: str,
                     progress: bool, request: dict) -> None:
-    from .atari import generate_atari_dataset
+    from .atari_controllers import generate_atari_dataset
 
     keep: list[Path] = []
     with staging_dir(root, "torchrl_lamo", keep) as tmp_root:
@@ -493,7 +480,7 @@ def _generate_atari(task: Task, transitions: int, seed: int, root: Path, final: 
 
 def _generate_kitchen(task: Task, transitions: int, seed: int, root: Path, final: Path, dataset_id: str,
                       progress: bool, request: dict) -> None:
-    from .kitchen import generate_kitchen_dataset
+    from .kitchen_controller import generate_kitchen_dataset
 
     keep: list[Path] = []
     with staging_dir(root, "torchrl_lamo", keep) as tmp_root:  # written aside, then one rename

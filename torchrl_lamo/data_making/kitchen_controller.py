@@ -312,7 +312,7 @@ def generate_kitchen_dataset(task, transitions: int, seed: int, dataset_id: str,
 
     import minari
 
-    from .generate import using_minari_root
+    from .minari_writing import using_minari_root
 
     full = FULL_PLAN_PROBABILITY[task.name]
     t0 = time.time()

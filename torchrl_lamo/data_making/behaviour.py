@@ -47,8 +47,8 @@ from .._utils.rng import rng_state, set_rng_state
 from .._utils.runtime import num_threads as _num_threads
 from .._utils.seeds import behaviour_seed
 from ..envs.tasks import Task, get_task
-from ._staging import move_into_place, remove_stale_staging, staging_dir
-from .errors import DatasetCorruptError, read_json, reason, safe_torch_load
+from ..datasets._staging import move_into_place, remove_stale_staging, staging_dir
+from ..datasets.errors import DatasetCorruptError, read_json, reason, safe_torch_load
 
 __all__ = [
     "POLICY_DIR",
