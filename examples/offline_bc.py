@@ -93,7 +93,7 @@ def main(argv=None) -> dict:
     for _ in range(cfg.depth):
         layers += [nn.Linear(d, cfg.hidden), nn.ReLU()]
         d = cfg.hidden
-    discrete = getattr(data, "actor_kwargs", {}).get("action_space") == "discrete"
+    discrete = data.num_actions is not None
     if discrete:  # Atari: the DQN CNN torso on the stacked frames, then logits over the actions
         net = _FramesNet(data.obs_shape, cfg.hidden, data.act_dim)
     else:

@@ -249,12 +249,18 @@ def main(argv=None) -> dict:
     data, device = s.data, s.device
 
     # ---- model: the LaMo actor on the LM backbone, and its loss
+    # The data's shape picks the token modules: stacked frames (Atari) take the CNN encoder and a
+    # head over the discrete actions, and, as in the reference Atari code, a timestep table sized
+    # by the data's largest timestep.
+    frames = len(data.obs_shape) == 3
+    data_kwargs = ({"obs_shape": data.obs_shape, "state_encoder": "cnn"} if frames else {}) | (
+        {"action_space": "discrete"} if data.num_actions is not None else {})
     actor = LaMoActor(LaMoConfig(
-        obs_dim=data.obs_dim, act_dim=data.act_dim, **getattr(data, "actor_kwargs", {}),  # Atari: CNN, discrete
+        obs_dim=data.obs_dim, act_dim=data.act_dim, **data_kwargs,
         backbone=cfg.backbone, pretrained=cfg.pretrained,
         n_layers=cfg.n_layers, finetune=cfg.finetune, lora_rank=cfg.lora_rank, lora_alpha=cfg.lora_alpha,
         lora_dropout=cfg.lora_dropout, mlp_embedding=cfg.mlp_embedding,
-        max_ep_len=getattr(data, "timestep_table", s.task.max_ep_len),  # Atari: the data's max timestep + 1
+        max_ep_len=data.max_timestep + 1 if frames else s.task.max_ep_len,
         seed=cfg.seed, language_attn_dropout=cfg.lm_attn_dropout)).to(device)
     if s.autocast_dtype == torch.bfloat16:  # frozen LM weights stored in bf16 once (autocast re-cast them per call)
         actor.cast_frozen_(torch.bfloat16)

@@ -411,7 +411,7 @@ def _generate_mujoco(task, transitions, seed, root, final, dataset_id, progress,
                     algorithm_name="SAC (TorchRL SACLoss), stopped at D4RL-medium level",
                     author="torchrl-lamo",
                     author_email="n/a",
-                    code_permalink="torchrl_lamo/datasets/generate.py",
+                    code_permalink="torchrl_lamo/data_making/generate.py",
                     ref_min_score=task.ref_min_score,
                     ref_max_score=task.ref_max_score,
                     description=(

@@ -32,6 +32,7 @@ from torchrl.data.replay_buffers.samplers import Sampler
 
 from .._utils.io import atomic_torch_save
 from ..envs.tasks import Task
+from .episodes import episode_column, keep_episodes, returns_to_go, subsample_episodes
 from .errors import DatasetCorruptError, safe_torch_load
 from .loader import check_values, load_minari_tensordict
 from .resolve import ResolvedDataset, resolve_dataset
@@ -39,20 +40,6 @@ from .resolve import ResolvedDataset, resolve_dataset
 __all__ = ["LaMoReplayBuffer", "SegmentSampler", "SegmentStorage", "subsample_episodes"]
 
 SAMPLE_KEYS = ("observation", "action", "return_to_go", "timestep")
-
-
-def subsample_episodes(num_episodes: int, ratio: float, seed: int) -> torch.Tensor:
-    """Indices (sorted) of a seeded random fraction ``ratio`` of ``num_episodes``
-    whole trajectories: ``max(1, floor(ratio * num_episodes))`` of them."""
-    if not isinstance(ratio, (int, float)) or isinstance(ratio, bool) or not (0.0 < float(ratio) <= 1.0):
-        raise ValueError(f"ratio must be a number in (0, 1], got {ratio!r}")
-    if num_episodes < 1:
-        raise ValueError("the dataset holds no episodes")
-    n_keep = max(1, int(float(ratio) * num_episodes + 1e-9))
-    if n_keep >= num_episodes:
-        return torch.arange(num_episodes)
-    g = torch.Generator().manual_seed(int(seed))
-    return torch.randperm(num_episodes, generator=g)[:n_keep].sort().values
 
 
 class SegmentSampler(Sampler):
@@ -160,6 +147,9 @@ class LaMoReplayBuffer:
         num_trajectories, num_transitions, obs_dim, act_dim.
         source_num_episodes, source_num_transitions: the size of the whole dataset before subsampling.
         episode_returns: float64 [num_trajectories] returns of the kept episodes.
+        obs_shape: the shape of one observation (``(obs_dim,)`` here); num_actions: the number of
+        discrete actions (``None``: continuous actions of ``act_dim`` dimensions); max_timestep:
+        the largest (clamped) timestep of the kept data.
         return_mean, return_std, normalized_score (percent, D4RL reference).
         replay_buffer: the underlying :class:`torchrl.data.ReplayBuffer`.
         storage_data: the kept, preprocessed transitions (TensorDict [num_transitions]).
@@ -198,35 +188,17 @@ class LaMoReplayBuffer:
         self.max_ep_len = int(max_ep_len)
         self.ratio, self.seed, self.context_len, self.batch_size = float(ratio), int(seed), int(context_len), int(batch_size)
 
-        # episode boundaries (the loader stores episodes contiguously, step 0 first)
-        episode = data["episode"].as_tensor() if hasattr(data["episode"], "as_tensor") else data["episode"]
-        episode = torch.as_tensor(episode)
-        n = episode.shape[0]
-        change = torch.ones(n, dtype=torch.bool)
-        change[1:] = episode[1:] != episode[:-1]
-        all_starts = torch.nonzero(change).squeeze(1)
-        all_lengths = torch.diff(torch.cat([all_starts, torch.tensor([n])]))
-        all_ids = episode[all_starts]
-        keep = subsample_episodes(all_starts.numel(), ratio, seed)
-        starts, lengths = all_starts[keep], all_lengths[keep]
-        self.kept_episode_ids = [int(i) for i in all_ids[keep]]
-        self.source_num_episodes, self.source_num_transitions = int(all_starts.numel()), int(n)
-
-        # gather the kept transitions (vectorised)
-        ep_of = torch.repeat_interleave(torch.arange(keep.numel()), lengths)
-        new_starts = torch.cumsum(lengths, 0) - lengths
-        idx = starts[ep_of] + (torch.arange(ep_of.numel()) - new_starts[ep_of])
+        kept = keep_episodes(episode_column(data), ratio, seed)
+        idx, lengths = kept.index, kept.lengths
+        self.kept_episode_ids = kept.ids
+        self.source_num_episodes, self.source_num_transitions = kept.source_num_episodes, kept.source_num_transitions
         obs = torch.as_tensor(data["observation"][idx], dtype=torch.float32)
         act = torch.as_tensor(data["action"][idx], dtype=torch.float32)
-        rew = torch.as_tensor(data["next", "reward"][idx]).reshape(-1).double()
+        rtg, self.episode_returns = returns_to_go(torch.as_tensor(data["next", "reward"][idx]), kept)
         step = torch.as_tensor(data["step"][idx]).long()
 
         self.obs_loc = obs.double().mean(0).float()
         self.obs_scale = (obs.double().std(0, unbiased=False) + 1e-6).float()
-        csum = torch.cumsum(rew, 0)
-        ep_total_end = csum[new_starts + lengths - 1]
-        rtg = ep_total_end[ep_of] - csum + rew  # sum of rewards from t to the episode end
-        self.episode_returns = (ep_total_end - torch.cat([torch.zeros(1, dtype=torch.float64), csum])[new_starts])
         self.storage_data = TensorDict(
             {
                 "observation": (obs - self.obs_loc) / self.obs_scale,
@@ -237,7 +209,7 @@ class LaMoReplayBuffer:
             batch_size=[idx.numel()],
         )
         self.generator = torch.Generator().manual_seed(self.seed)
-        self.sampler = SegmentSampler(new_starts, lengths, self.context_len, self.generator)
+        self.sampler = SegmentSampler(kept.starts, lengths, self.context_len, self.generator)
         self.replay_buffer = ReplayBuffer(
             storage=SegmentStorage(self.storage_data),
             sampler=self.sampler,
@@ -247,6 +219,13 @@ class LaMoReplayBuffer:
         self.episode_lengths = lengths
         self.obs_dim = int(obs.shape[-1])
         self.act_dim = int(act.shape[-1])
+        self.obs_shape = (self.obs_dim,)
+
+    num_actions: int | None = None  # continuous actions
+
+    @property
+    def max_timestep(self) -> int:
+        return int(self.storage_data["timestep"].max())
 
     # ------------------------------------------------------------------ sampling
     def sample(self, batch_size: int | None = None, return_info: bool = False):

@@ -26,7 +26,6 @@ import json
 import os
 import warnings
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import torch
@@ -37,7 +36,8 @@ from .._utils.io import atomic_write_json
 from .._utils.paths import cache_root
 from ..envs.tasks import Task
 from ._staging import move_into_place, remove_stale_staging, staging_dir
-from .buffer import LaMoReplayBuffer, SegmentSampler, SegmentStorage, subsample_episodes
+from .buffer import LaMoReplayBuffer, SegmentSampler, SegmentStorage
+from .episodes import episode_column, keep_episodes, returns_to_go
 from .errors import DatasetCorruptError, InvalidDataError, read_json, reason
 from .loader import _fingerprint, _regenerate_hint, open_minari
 from .resolve import ResolvedDataset, resolve_dataset
@@ -174,11 +174,14 @@ class FrameReplayBuffer(LaMoReplayBuffer):
     docstring), ``action`` int64 ``[B, K]`` (the action index), ``return_to_go`` (scale 1 for
     Atari), ``timestep``, ``mask``; padding steps are all zeros. ``obs_loc`` = 0 and
     ``obs_scale`` = 255 (the evaluator scales the env's frames to [0, 1] with them; the CNN
-    divides uint8 frames by 255 itself). ``obs_shape`` = ``(S, 84, 84)``, ``act_dim`` = the
-    number of actions, :attr:`actor_kwargs` = what :class:`~torchrl_lamo.LaMoConfig` needs,
-    :attr:`timestep_table` = the kept data's largest timestep + 1 (the reference Atari code's
-    timestep-embedding size; later evaluation steps use its last row).
+    divides uint8 frames by 255 itself). ``obs_shape`` = ``(S, 84, 84)``, ``frame_shape`` =
+    ``(84, 84)``, ``act_dim`` = ``num_actions`` = the number of discrete actions,
+    :attr:`max_timestep` = the kept data's largest timestep and :attr:`timestep_table` = it + 1
+    (the reference Atari code's timestep-embedding size; later evaluation steps use its last row).
+    Facts about the data only: the caller decides what model they call for.
     """
+
+    frame_shape = FRAME_SHAPE
 
     def __init__(self, dataset, ratio: float = 1.0, seed: int = 0, context_len: int = 30, batch_size: int = 128,
                  return_scale: float | None = None, max_ep_len: int | None = None, task: Task | None = None,
@@ -202,24 +205,11 @@ class FrameReplayBuffer(LaMoReplayBuffer):
         self.frames = fd.frames
         self._frames_np = fd.frames.numpy() if isinstance(fd.frames, torch.Tensor) else np.asarray(fd.frames)
         data = fd.transitions
-        episode = data["episode"].as_tensor() if hasattr(data["episode"], "as_tensor") else data["episode"]
-        n = episode.shape[0]
-        change = torch.ones(n, dtype=torch.bool)
-        change[1:] = episode[1:] != episode[:-1]
-        all_starts = torch.nonzero(change).squeeze(1)
-        all_lengths = torch.diff(torch.cat([all_starts, torch.tensor([n])]))
-        keep = subsample_episodes(all_starts.numel(), ratio, seed)
-        starts, lengths = all_starts[keep], all_lengths[keep]
-        self.kept_episode_ids = [int(i) for i in episode[all_starts][keep]]
-        self.source_num_episodes, self.source_num_transitions = int(all_starts.numel()), int(n)
-        ep_of = torch.repeat_interleave(torch.arange(keep.numel()), lengths)
-        new_starts = torch.cumsum(lengths, 0) - lengths
-        idx = starts[ep_of] + (torch.arange(ep_of.numel()) - new_starts[ep_of])
-        rew = torch.as_tensor(data["next", "reward"][idx]).reshape(-1).double()
-        csum = torch.cumsum(rew, 0)
-        ep_total_end = csum[new_starts + lengths - 1]
-        rtg = ep_total_end[ep_of] - csum + rew
-        self.episode_returns = ep_total_end - torch.cat([torch.zeros(1, dtype=torch.float64), csum])[new_starts]
+        kept = keep_episodes(episode_column(data), ratio, seed)
+        idx, lengths = kept.index, kept.lengths
+        self.kept_episode_ids = kept.ids
+        self.source_num_episodes, self.source_num_transitions = kept.source_num_episodes, kept.source_num_transitions
+        rtg, self.episode_returns = returns_to_go(torch.as_tensor(data["next", "reward"][idx]), kept)
         self.storage_data = TensorDict({
             "frame_index": torch.as_tensor(data["frame_index"][idx]).long(),
             "first_frame": torch.as_tensor(data["first_frame"][idx]).long(),
@@ -228,22 +218,22 @@ class FrameReplayBuffer(LaMoReplayBuffer):
             "timestep": torch.as_tensor(data["step"][idx]).long().clamp(max=self.max_ep_len - 1),
         }, batch_size=[idx.numel()])
         self.generator = torch.Generator().manual_seed(self.seed)
-        self.sampler = SegmentSampler(new_starts, lengths, self.context_len, self.generator)
+        self.sampler = SegmentSampler(kept.starts, lengths, self.context_len, self.generator)
         self.replay_buffer = ReplayBuffer(storage=SegmentStorage(self.storage_data), sampler=self.sampler,
                                           batch_size=self.batch_size, collate_fn=lambda x: x)
         self.episode_lengths = lengths
-        # DT-Atari / LaMo's Atari code size the timestep table by the data: max timestep + 1
-        self.timestep_table = int(self.storage_data["timestep"].max()) + 1
         self.obs_shape = (self.frame_stack, *FRAME_SHAPE)
         self.obs_dim = int(np.prod(self.obs_shape))
         self.act_dim = int(fd.num_actions)
+        self.num_actions = self.act_dim
         self.obs_loc = torch.tensor(0.0)
         self.obs_scale = torch.tensor(255.0)
         self._offsets = torch.arange(-(self.frame_stack - 1), 1)  # oldest first
 
     @property
-    def actor_kwargs(self) -> dict[str, Any]:
-        return {"obs_shape": self.obs_shape, "state_encoder": "cnn", "action_space": "discrete"}
+    def timestep_table(self) -> int:
+        """DT-Atari / LaMo's Atari code size the timestep table by the data: max timestep + 1."""
+        return self.max_timestep + 1
 
     def stack_index(self, frame_index: torch.Tensor, first_frame: torch.Tensor) -> torch.Tensor:
         """Frame indices ``[..., S]`` of the stacks ending at ``frame_index`` (first frame repeated)."""

@@ -31,6 +31,7 @@ import torch
 from tensordict import TensorDict
 
 from .buffer import LaMoReplayBuffer
+from .episodes import episode_column, keep_episodes
 
 __all__ = ["TransitionSampler", "kept_transition_index", "return_range_reward_scale"]
 
@@ -38,25 +39,7 @@ __all__ = ["TransitionSampler", "kept_transition_index", "return_range_reward_sc
 def kept_transition_index(data: TensorDict, buffer: LaMoReplayBuffer) -> torch.Tensor:
     """Rows of the loader TensorDict ``data`` holding the buffer's kept transitions, in the
     order of ``buffer.storage_data`` (LongTensor [buffer.num_transitions])."""
-    episode = torch.as_tensor(data["episode"].as_tensor() if hasattr(data["episode"], "as_tensor")
-                              else data["episode"]).reshape(-1)
-    n = episode.shape[0]
-    change = torch.ones(n, dtype=torch.bool)
-    change[1:] = episode[1:] != episode[:-1]
-    starts = torch.nonzero(change).squeeze(1)
-    lengths = torch.diff(torch.cat([starts, torch.tensor([n])]))
-    position = {int(e): i for i, e in enumerate(episode[starts].tolist())}
-    if len(position) != starts.numel():
-        raise ValueError("the dataset's episodes are not stored contiguously (an episode id appears twice)")
-    try:
-        keep = torch.tensor([position[e] for e in buffer.kept_episode_ids], dtype=torch.long)
-    except KeyError as err:
-        raise ValueError(f"episode {err.args[0]} kept by the buffer is not in this dataset; pass the dataset "
-                         "the buffer was built from") from None
-    k_starts, k_lengths = starts[keep], lengths[keep]
-    ep_of = torch.repeat_interleave(torch.arange(keep.numel()), k_lengths)
-    new_starts = torch.cumsum(k_lengths, 0) - k_lengths
-    return k_starts[ep_of] + (torch.arange(ep_of.numel()) - new_starts[ep_of])
+    return keep_episodes(episode_column(data), ids=buffer.kept_episode_ids).index
 
 
 def return_range_reward_scale(buffer: LaMoReplayBuffer, max_episode_steps: int = 1000) -> float:
