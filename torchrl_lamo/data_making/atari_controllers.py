@@ -412,7 +412,7 @@ def generate_atari_dataset(task: Task, transitions: int, seed: int, final: Path,
                         observation_space=obs_space, action_space=act_space,
                         algorithm_name=f"RAM controller ({task.name}), epsilon {ctrl.epsilon}",
                         author="torchrl-lamo", author_email="n/a",
-                        code_permalink="torchrl_lamo/datasets/atari.py",
+                        code_permalink="torchrl_lamo/data_making/atari_controllers.py",
                         ref_min_score=task.ref_min_score, ref_max_score=task.ref_max_score,
                         description=(f"d4rl-atari-style {task.name}-medium data on {task.env_id} (DQN preprocessing, "
                                      "single grey 84x84 frames, stack them at sampling time): a RAM-reading "

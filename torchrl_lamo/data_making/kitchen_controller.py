@@ -329,7 +329,7 @@ def generate_kitchen_dataset(task, transitions: int, seed: int, dataset_id: str,
             observation_space=obs_space, action_space=act_space,
             algorithm_name=f"scripted end-effector controller (damped least squares), action noise {noise}; "
                            f"all four subtasks in {full:.0%} of the episodes, a random subset else",
-            author="torchrl-lamo", author_email="n/a", code_permalink="torchrl_lamo/datasets/kitchen.py",
+            author="torchrl-lamo", author_email="n/a", code_permalink="torchrl_lamo/data_making/kitchen_controller.py",
             ref_min_score=task.ref_min_score, ref_max_score=task.ref_max_score,
             description=(f"{task.name}-style data on FrankaKitchen-v1 (tasks microwave, kettle, light switch, "
                          "slide cabinet): a scripted end-effector controller opens the microwave, pushes the kettle "
