@@ -2,8 +2,9 @@
 
 Layout (each folder imports only the ones before it in this list; ``tests/test_layout.py``):
 ``_utils`` (IO, RNG, seeds, runtime, errors) < ``envs`` (task registry) < ``modules``
-(backbones, actor, inference wrapper) < ``objectives`` (LaMoLoss) < ``datasets`` (data,
-corpus, behaviour policies) < ``evaluation`` < ``trainer`` (run folder, loop, config, logging).
+(backbones, actor, inference wrapper) < ``objectives`` (LaMoLoss) < ``datasets`` (reading
+data, corpus) < ``data_making`` (behaviour policies, controllers, generation) < ``evaluation``
+< ``trainer`` (run folder, loop, config, logging) < ``sweep``.
 
 The names below are imported on first use, so ``import torchrl_lamo.trainer.config`` (what
 the examples' ``--help`` needs) does not pay for torch, transformers and peft.

@@ -30,7 +30,7 @@ Episode ``k`` of a dataset with seed ``s`` resets with seed ``s * 10**6 + k`` an
 epsilon coin flips and random actions from ``numpy.random.default_rng([s, k])``, so every
 episode replays exactly from its recorded seed. The card of each controller (its settings, its
 return over 20 episodes and the command that reproduces it) is committed as
-``torchrl_lamo/datasets/policies/<game>-medium.json``
+``torchrl_lamo/data_making/policies/<game>-medium.json``
 (``python -m torchrl_lamo.datasets controller-card breakout``).
 """
 from __future__ import annotations
@@ -359,7 +359,7 @@ def write_controller_card(task: Task | str, episodes: int = 20, seed: int = 10_0
         "kind": "ram-controller",
         "controller": asdict(ctrl),
         "description": "hand-written controller reading the emulator RAM, epsilon-random actions "
-                       "(torchrl_lamo/datasets/atari.py)",
+                       "(torchrl_lamo/data_making/atari_controllers.py)",
         "env_settings": ATARI_SETTINGS,
         "eval": {"episodes": int(episodes), "reset_seeds": f"{seed * 10**6}..{seed * 10**6 + episodes - 1}",
                  "return_mean": float(rets.mean()), "return_std": float(rets.std()),

@@ -21,7 +21,7 @@ the one that generates the data) has a mean return inside the task's medium band
 atomically every ``save_every`` frames (argument of ``train_policy``) and when the process gets SIGTERM/SIGINT,
 so ``timeout 550 python -m torchrl_lamo.datasets train-policy hopper`` can be
 repeated until it reports success. The result is the actor only, as safetensors,
-plus a JSON card, under ``torchrl_lamo/datasets/policies/<task>-medium.*``.
+plus a JSON card, under ``torchrl_lamo/data_making/policies/<task>-medium.*``.
 
 Reset seeds of every evaluation come from the seed plan,
 :func:`torchrl_lamo._utils.seeds.behaviour_seed` (policy_eval, fresh, final, screening,

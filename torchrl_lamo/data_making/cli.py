@@ -55,7 +55,7 @@ def main(argv=None) -> int:
     c.add_argument("task", help="breakout, qbert or pong")
     c.add_argument("--episodes", type=positive_int, default=20)
     c.add_argument("--seed", type=seed_int, default=10_000, help="reset seeds seed*10**6 + k")
-    c.add_argument("--out", default=None, help="card path (default torchrl_lamo/datasets/policies/<task>-medium.json)")
+    c.add_argument("--out", default=None, help="card path (default torchrl_lamo/data_making/policies/<task>-medium.json)")
 
     k = sub.add_parser("kitchen-controller", help="run the scripted Kitchen controller: subtasks per episode")
     k.add_argument("--episodes", type=positive_int, default=20)

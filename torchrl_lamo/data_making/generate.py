@@ -272,7 +272,7 @@ def generate_dataset(
     Args:
         name: ``"hopper-medium"``, ``"halfcheetah-medium"``, ``"walker2d-medium"``, ``"reacher2d-medium"``,
             an Atari ``"<game>-medium"`` or ``"kitchen-complete"`` / ``"kitchen-partial"`` /
-            ``"kitchen-mixed"`` (the scripted Kitchen controller, :mod:`torchrl_lamo.datasets.kitchen`).
+            ``"kitchen-mixed"`` (the scripted Kitchen controller, :mod:`torchrl_lamo.data_making.kitchen_controller`).
         transitions: minimum number of transitions (whole episodes are kept); default the task's
             canonical size (1,000,000; Kitchen: the Minari port's, e.g. kitchen-partial 136,950).
         seed: seed of the episode resets and of the action noise.
@@ -350,9 +350,9 @@ def _generate(name, transitions, seed, out, policy_file, num_envs, dataset_id, p
             return existing, False
         remove_stale_staging(root)  # left by a killed generation (dead pid); a live run's folder is kept
         try:
-            if task.is_atari:  # a RAM controller, single-frame Minari data (torchrl_lamo/datasets/atari.py)
+            if task.is_atari:  # a RAM controller, single-frame Minari data (torchrl_lamo/data_making/atari_controllers.py)
                 _generate_atari(task, transitions, seed, root, final, dataset_id, progress, request)
-            elif task.is_kitchen:  # a scripted controller, dict observations (torchrl_lamo/datasets/kitchen.py)
+            elif task.is_kitchen:  # a scripted controller, dict observations (torchrl_lamo/data_making/kitchen_controller.py)
                 _generate_kitchen(task, transitions, seed, root, final, dataset_id, progress, request)
             else:
                 _generate_mujoco(task, transitions, seed, root, final, dataset_id, progress, request, policy,

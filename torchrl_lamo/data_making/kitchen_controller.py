@@ -40,7 +40,7 @@ An episode that completes all four ends with a termination (the env's), the othe
 280-step limit. :func:`collect_kitchen_episodes` records them as Minari ``EpisodeBuffer`` s with
 the env's dict observation (``observation`` 59, ``achieved_goal``/``desired_goal`` dicts per task);
 :func:`generate_kitchen_dataset` writes them (the caller stages the folder and renames it into
-place, :func:`torchrl_lamo.datasets.generate.generate_dataset`).
+place, :func:`torchrl_lamo.data_making.generate_dataset`).
 """
 from __future__ import annotations
 
@@ -335,7 +335,7 @@ def generate_kitchen_dataset(task, transitions: int, seed: int, dataset_id: str,
                          "slide cabinet): a scripted end-effector controller opens the microwave, pushes the kettle "
                          "to the top-left burner, turns on the light and opens the slide cabinet; "
                          f"{full:.0%} of the episodes attempt all four, the others a random subset. Dict "
-                         "observations as D4RL/kitchen/*; torchrl_lamo/datasets/kitchen.py."),
+                         "observations as D4RL/kitchen/*; torchrl_lamo/data_making/kitchen_controller.py."),
         )
         ds.storage.update_metadata({"torchrl_lamo": json.dumps({
             "task": task.name, "seed": seed, "reset_seeds": f"{seed * 10**6}..",

@@ -21,7 +21,7 @@ tests, so that data and evaluation see exactly the same frames:
 * ``gymnasium.wrappers.FrameStackObservation(stack_size=4, padding_type="reset")`` for the
   policy's observation ``[4, 84, 84]`` (oldest frame first; at the start of an episode the reset
   frame is repeated). Datasets store single frames (``frame_stack=1``) and stack them the same
-  way at sampling time (:class:`~torchrl_lamo.datasets.frames.FrameReplayBuffer`).
+  way at sampling time (:class:`~torchrl_lamo.datasets.FrameReplayBuffer`).
 
 >>> env = make_atari_env("breakout")                  # doctest: +SKIP
 >>> obs, info = env.reset(seed=0); obs.shape, obs.dtype   # doctest: +SKIP

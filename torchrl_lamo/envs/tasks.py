@@ -230,7 +230,7 @@ TASKS: dict[str, Task] = {
 # (0..4), normalised 100 * R / 4; return-to-go unscaled (scale 1, the reference code's); 280-step
 # episodes; the paper's row: K=20, lr 1e-4, weight decay 1e-5, 100K steps, the score the mean of the
 # evaluations in the last 20K; targets 5 and 4 (raw subtasks). Local data: a scripted controller
-# (torchrl_lamo/datasets/kitchen.py) under torchrl_lamo/kitchen/scripted-<kind>; canonical sizes: Minari's ports'.
+# (torchrl_lamo/data_making/kitchen_controller.py) under torchrl_lamo/kitchen/scripted-<kind>; canonical sizes: Minari's ports'.
 _KITCHEN_LARGE_LM = {"complete": (0.3,), "partial": (1.0,)}  # the paper's GPT-2 medium cells
 _KITCHEN_SIZES = {"complete": 4_209, "partial": 136_950, "mixed": 136_950}  # transitions of Minari's ports
 for _kind, _size in _KITCHEN_SIZES.items():

@@ -65,7 +65,7 @@ def load_offline_data(dataset: str, task: Task, *, ratio: float, seed: int, cont
     if pinned and resolved is not None:
         _check_same_id(pinned, resolved, dataset, run_path)
     env_check = _check_recorded_env(resolved, dataset, task)
-    # Atari: single frames stacked at sampling time (FrameReplayBuffer, torchrl_lamo/datasets/frames.py)
+    # Atari: single frames stacked at sampling time (FrameReplayBuffer, torchrl_lamo/datasets/frame_buffer.py)
     buffer_cls = FrameReplayBuffer if task.is_atari else LaMoReplayBuffer
     rb = buffer_cls(name, ratio=ratio, seed=seed, context_len=context_len, batch_size=batch_size,
                     allow_download=generate_transitions is None)
