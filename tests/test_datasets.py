@@ -258,7 +258,8 @@ def test_committed_policies_load_and_act_like_trained_policies():
 
 def test_sac_behaviour_training_resumes_and_writes_card(tmp_path):
     """The TorchRL SAC trainer: a checkpointed chunk, a resumed chunk, then the card."""
-    from torchrl_lamo.data_making.behaviour import load_policy, train_policy
+    from torchrl_lamo.data_making.behaviour import load_policy
+    from torchrl_lamo.data_making.sac import train_policy
 
     kw = dict(init_random_frames=200, frames_per_batch=50, eval_every=100, eval_every_near=100, eval_episodes=2,
               confirm_episodes=2, workdir=tmp_path / "work", out_dir=tmp_path / "out", save_every=50, batch_size=64)
@@ -278,7 +279,7 @@ def test_sac_behaviour_training_resumes_and_writes_card(tmp_path):
 
 
 def test_sac_corrupt_checkpoint_clear_error_nothing_deleted(tmp_path):
-    from torchrl_lamo.data_making.behaviour import train_policy
+    from torchrl_lamo.data_making.sac import train_policy
 
     work = tmp_path / "work"
     work.mkdir()

@@ -82,10 +82,10 @@ def _check_message(err: BaseException, *needles) -> None:
 
 def test_import_is_light_and_sac_is_lazy():
     code = ("import sys, torchrl_lamo.datasets as d; "
-            "assert 'torchrl_lamo.data_making.behaviour' not in sys.modules, 'SAC module imported eagerly'; "
+            "assert 'torchrl_lamo.data_making.sac' not in sys.modules, 'SAC module imported eagerly'; "
             "assert 'torchrl_lamo.data_making' not in sys.modules, 'the reader imported the maker'; "
             "assert 'torchrl.objectives' not in sys.modules and 'torchrl.collectors' not in sys.modules; "
-            "f = d.train_policy; assert 'torchrl_lamo.data_making.behaviour' in sys.modules; "
+            "f = d.train_policy; assert 'torchrl_lamo.data_making.sac' in sys.modules; "
             "from torchrl_lamo.datasets import BatchedPolicy, evaluate_policy, load_policy, policy_path; "
             "assert not hasattr(d, 'TrajectoryDataset')")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
@@ -93,7 +93,7 @@ def test_import_is_light_and_sac_is_lazy():
 
 
 def test_behaviour_module_does_not_import_the_trainer():
-    tree = ast.parse((MAKING / "behaviour.py").read_text())
+    tree = ast.parse((MAKING / "sac.py").read_text())
     mods = {(n.module or "", n.level) for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)}
     assert not [m for m, lvl in mods if m.split(".")[0] in ("training", "trainer") and lvl >= 2]
     assert ("_utils.rng", 2) in mods
@@ -138,10 +138,10 @@ def test_behaviour_seed_streams_are_disjoint():
 
 
 def test_sac_trainer_uses_the_seed_plan(tmp_path, monkeypatch):
-    from torchrl_lamo.data_making import behaviour as behavior
+    from torchrl_lamo.data_making import sac as behavior
 
-    src = (MAKING / "behaviour.py").read_text()
-    assert not re.search(r"\b[1-5]0_000\s*\+\s*seed", src), "magic seed offsets left in behavior.py"
+    src = (MAKING / "behaviour.py").read_text() + (MAKING / "sac.py").read_text()
+    assert not re.search(r"\b[1-5]0_000\s*\+\s*seed", src), "magic seed offsets left in the behaviour modules"
     calls = []
 
     def fake_eval(policy, env_id, num_episodes=20, seed=0, max_steps=None):
@@ -331,7 +331,7 @@ def test_damaged_policy_card(tmp_path, how):
 
 @pytest.mark.parametrize("how", DAMAGE + ("hostile", "not-a-checkpoint"))
 def test_damaged_sac_checkpoint(tmp_path, how):
-    from torchrl_lamo.data_making.behaviour import train_policy
+    from torchrl_lamo.data_making.sac import train_policy
 
     work = tmp_path / "work"
     work.mkdir()

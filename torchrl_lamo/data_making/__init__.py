@@ -7,9 +7,10 @@ trainer: a run that may generate missing data asks :func:`ensure_dataset` here.
   committed SAC policy for MuJoCo and Reacher2d, a RAM controller for Atari, the scripted
   controller for Kitchen); :func:`collect_episodes`, :func:`using_minari_root`;
 * :func:`ensure_dataset`: resolve a run's dataset, generating it when the run asks for that;
-* the SAC behaviour policies (:mod:`.behaviour`): :func:`train_policy`, :func:`load_policy`,
-  :func:`load_policy_card`, :func:`policy_path`, :func:`evaluate_policy`,
-  :class:`BatchedPolicy` (imported on first use: torchrl's objectives and collectors are heavy);
+* the behaviour policies (:mod:`.behaviour`): :func:`load_policy`, :func:`load_policy_card`,
+  :func:`policy_path`, :func:`evaluate_policy`, :class:`BatchedPolicy`; their SAC training
+  (:mod:`.sac`): :func:`train_policy` (both imported on first use: torchrl's objectives and
+  collectors are heavy);
 * the controllers: :mod:`.atari_controllers` (Atari RAM controllers and their cards),
   :mod:`.kitchen_controller` (the scripted Franka Kitchen controller).
 
@@ -20,15 +21,15 @@ from .ensure import ensure_dataset
 from .generate import MAX_NUM_ENVS, check_data_root, collect_episodes, generate_dataset
 from .minari_writing import using_minari_root
 
-_LAZY = {  # the SAC behaviour module (torchrl objectives/collectors) loads on first use
+_LAZY = {  # the behaviour-policy modules (torch, torchrl objectives/collectors) load on first use
     "BatchedPolicy": "behaviour",
     "evaluate_policy": "behaviour",
-    "export_closest_snapshot": "behaviour",
+    "export_closest_snapshot": "sac",
     "load_policy": "behaviour",
     "load_policy_card": "behaviour",
     "make_actor_net": "behaviour",
     "policy_path": "behaviour",
-    "train_policy": "behaviour",
+    "train_policy": "sac",
 }
 
 __getattr__, __dir__ = lazy_exports(__name__, globals(), _LAZY)

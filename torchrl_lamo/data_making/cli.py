@@ -120,10 +120,10 @@ def _run(args, state: dict) -> int:
             rb = make_replay_buffer(str(path), task=get_task(args.name))
             print(json.dumps({"path": str(path), **{k: v for k, v in rb.info().items() if k != "kept_episode_ids"}}, indent=2))
         elif args.cmd == "train-policy":
-            from .behaviour import train_policy
+            from .sac import train_policy
 
             if args.export_closest:
-                from .behaviour import export_closest_snapshot
+                from .sac import export_closest_snapshot
 
                 res = export_closest_snapshot(args.task, workdir=args.workdir, out_dir=args.out_dir,
                                               eval_episodes=args.eval_episodes, seed=args.seed)
