@@ -149,6 +149,9 @@ def test_sac_trainer_uses_the_seed_plan(tmp_path, monkeypatch):
         return np.zeros(num_episodes)
 
     monkeypatch.setattr(behavior, "evaluate_policy", fake_eval)
+    from torchrl_lamo.data_making import behaviour  # the card's evaluations
+
+    monkeypatch.setattr(behaviour, "evaluate_policy", fake_eval)
     res = behavior.train_policy("hopper", steps=200, seed=2, workdir=tmp_path / "w", out_dir=tmp_path / "out",
                                 init_random_frames=100, frames_per_batch=50, eval_every=100, eval_episodes=2,
                                 confirm_episodes=2, batch_size=32, band=(-1.0, 1.0))

@@ -15,7 +15,10 @@ import numpy as np
 import torch
 from torch import nn
 
+from .._utils.io import atomic_safetensors, atomic_write_json
 from .._utils.runtime import num_threads as _num_threads
+from .._utils.runtime import versions
+from .._utils.seeds import behaviour_seed
 from ..datasets.errors import DatasetCorruptError, read_json, reason
 from ..envs.tasks import Task, get_task
 
@@ -27,6 +30,7 @@ __all__ = [
     "policy_path",
     "BatchedPolicy",
     "evaluate_policy",
+    "write_policy_card",
 ]
 
 POLICY_DIR = Path(__file__).resolve().parent / "policies"
@@ -176,3 +180,54 @@ def _evaluate(policy, env_id, num_episodes, seed, max_steps):
     for e in envs:
         e.close()
     return returns
+
+
+def write_policy_card(task, net, state, ev, seed, out_dir, rets, band, eval_seed=None, note="in band"):
+    """Write the actor (safetensors) and its card (JSON: the training, the stopping evaluation
+    ``rets``, a fresh and a deterministic evaluation, versions) to ``out_dir``; returns the card."""
+    from tqdm.auto import tqdm
+
+    eval_seed = behaviour_seed("policy_eval", seed) if eval_seed is None else eval_seed
+    fresh_seed = behaviour_seed("fresh", seed)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    st = out_dir / f"{task.name}-medium.safetensors"
+    card = out_dir / f"{task.name}-medium.json"
+    atomic_safetensors(net.state_dict(), st, metadata={"task": task.name, "env_id": task.env_id})
+    det = evaluate_policy(BatchedPolicy(net, deterministic=True), task.env_id, len(rets),
+                          seed=behaviour_seed("policy_eval", seed))
+    # the stopping evaluation is selected for landing in the band; report a fresh one too
+    fresh = evaluate_policy(BatchedPolicy(net), task.env_id, len(rets), seed=fresh_seed)
+    info = {
+        "task": task.name,
+        "env_id": task.env_id,
+        "algorithm": "SAC (torchrl.objectives.SACLoss, SoftUpdate tau=0.005, gamma=0.99, auto temperature)",
+        "actor": {"hidden": list(HIDDEN), "distribution": "TanhNormal", "scale_mapping": "biased_softplus_1.0"},
+        "train_env_steps": state["frames"],
+        "gradient_updates": state["updates"],
+        "train_wall_time_s": round(state["wall_s"], 1),
+        "seed": seed,
+        "medium_band": list(band),
+        "train_command": f"python -m torchrl_lamo.datasets train-policy {task.name} --seed {seed}",
+        "eval": {
+            "episodes": int(len(rets)),
+            "policy": "stochastic (tanh(loc + scale * eps)), as used for dataset generation",
+            "return_mean": float(rets.mean()),
+            "return_std": float(rets.std()),
+            "normalized_score": float(task.normalized_score(rets.mean())),
+            "reset_seeds": f"{eval_seed}..{eval_seed + len(rets) - 1}",
+        },
+        "eval_independent": {
+            "episodes": int(len(fresh)),
+            "policy": "stochastic, fresh reset seeds (not used for the stopping decision)",
+            "return_mean": float(fresh.mean()),
+            "return_std": float(fresh.std()),
+            "normalized_score": float(task.normalized_score(fresh.mean())),
+            "reset_seeds": f"{fresh_seed}..{fresh_seed + len(fresh) - 1}",
+        },
+        "eval_deterministic": {"return_mean": float(det.mean()), "return_std": float(det.std())},
+        "eval_history": state["evals"],
+        "versions": versions(),
+    }
+    atomic_write_json(card, info)
+    tqdm.write(f"[train-policy] {task.name}: {note} {tuple(band)} -> wrote {st} and {card}")
+    return info

@@ -46,12 +46,11 @@ from torch import nn
 from .._utils.io import atomic_safetensors, atomic_torch_save, atomic_write_json
 from .._utils.rng import rng_state, set_rng_state
 from .._utils.runtime import num_threads as _num_threads
-from .._utils.runtime import versions
 from .._utils.seeds import behaviour_seed
 from ..datasets._staging import move_into_place, remove_stale_staging, staging_dir
 from ..datasets.errors import DatasetCorruptError, reason, safe_torch_load
 from ..envs.tasks import Task, get_task
-from .behaviour import HIDDEN, POLICY_DIR, BatchedPolicy, evaluate_policy, load_policy, make_actor_net
+from .behaviour import HIDDEN, POLICY_DIR, BatchedPolicy, evaluate_policy, load_policy, make_actor_net, write_policy_card
 
 __all__ = ["SACSettings", "train_policy", "export_closest_snapshot"]
 
@@ -307,7 +306,7 @@ class _SACRun:
                 if state["frames"] >= state["next_eval"]:
                     ev, rets, confirmed = self.evaluate(metrics, log, tlogger)
                     if confirmed:
-                        result = _finish(task, self.net, state, ev, cfg.seed, self.out_dir, rets, self.band)
+                        result = write_policy_card(task, self.net, state, ev, cfg.seed, self.out_dir, rets, self.band)
                         state["done"], state["result"] = True, result
                         self.save_checkpoint()
                         break
@@ -398,7 +397,7 @@ def export_closest_snapshot(task_name: str, workdir=None, out_dir=None, eval_epi
     st = dict(state)
     st["frames"], st["wall_s"] = e["frames"], e["wall_s"]
     st["updates"] = max(0, e["frames"] - 5000)
-    info = _finish(task, pol.net, st, e, seed, out_dir, rets, band, eval_seed=final_seed,
+    info = write_policy_card(task, pol.net, st, e, seed, out_dir, rets, band, eval_seed=final_seed,
                    note="closest snapshot to the band")
     info["selection"] = {
         "rule": f"snapshot whose {screen_episodes}-episode mean (reset seeds {behaviour_seed('screening', seed)}..) "
@@ -410,53 +409,4 @@ def export_closest_snapshot(task_name: str, workdir=None, out_dir=None, eval_epi
     }
     info["eval_history"] = state["evals"]
     atomic_write_json(out_dir / f"{task.name}-medium.json", info)
-    return info
-
-
-def _finish(task, net, state, ev, seed, out_dir, rets, band, eval_seed=None, note="in band"):
-    from tqdm.auto import tqdm
-
-    eval_seed = behaviour_seed("policy_eval", seed) if eval_seed is None else eval_seed
-    fresh_seed = behaviour_seed("fresh", seed)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    st = out_dir / f"{task.name}-medium.safetensors"
-    card = out_dir / f"{task.name}-medium.json"
-    atomic_safetensors(net.state_dict(), st, metadata={"task": task.name, "env_id": task.env_id})
-    det = evaluate_policy(BatchedPolicy(net, deterministic=True), task.env_id, len(rets),
-                          seed=behaviour_seed("policy_eval", seed))
-    # the stopping evaluation is selected for landing in the band; report a fresh one too
-    fresh = evaluate_policy(BatchedPolicy(net), task.env_id, len(rets), seed=fresh_seed)
-    info = {
-        "task": task.name,
-        "env_id": task.env_id,
-        "algorithm": "SAC (torchrl.objectives.SACLoss, SoftUpdate tau=0.005, gamma=0.99, auto temperature)",
-        "actor": {"hidden": list(HIDDEN), "distribution": "TanhNormal", "scale_mapping": "biased_softplus_1.0"},
-        "train_env_steps": state["frames"],
-        "gradient_updates": state["updates"],
-        "train_wall_time_s": round(state["wall_s"], 1),
-        "seed": seed,
-        "medium_band": list(band),
-        "train_command": f"python -m torchrl_lamo.datasets train-policy {task.name} --seed {seed}",
-        "eval": {
-            "episodes": int(len(rets)),
-            "policy": "stochastic (tanh(loc + scale * eps)), as used for dataset generation",
-            "return_mean": float(rets.mean()),
-            "return_std": float(rets.std()),
-            "normalized_score": float(task.normalized_score(rets.mean())),
-            "reset_seeds": f"{eval_seed}..{eval_seed + len(rets) - 1}",
-        },
-        "eval_independent": {
-            "episodes": int(len(fresh)),
-            "policy": "stochastic, fresh reset seeds (not used for the stopping decision)",
-            "return_mean": float(fresh.mean()),
-            "return_std": float(fresh.std()),
-            "normalized_score": float(task.normalized_score(fresh.mean())),
-            "reset_seeds": f"{fresh_seed}..{fresh_seed + len(fresh) - 1}",
-        },
-        "eval_deterministic": {"return_mean": float(det.mean()), "return_std": float(det.std())},
-        "eval_history": state["evals"],
-        "versions": versions(),
-    }
-    atomic_write_json(card, info)
-    tqdm.write(f"[train-policy] {task.name}: {note} {tuple(band)} -> wrote {st} and {card}")
     return info
