@@ -189,7 +189,7 @@ class LaMoReplayBuffer:
         self.ratio, self.seed, self.context_len, self.batch_size = float(ratio), int(seed), int(context_len), int(batch_size)
 
         kept = keep_episodes(episode_column(data), ratio, seed)
-        idx, lengths = kept.index, kept.lengths
+        idx = kept.index
         self.kept_episode_ids = kept.ids
         self.source_num_episodes, self.source_num_transitions = kept.source_num_episodes, kept.source_num_transitions
         obs = torch.as_tensor(data["observation"][idx], dtype=torch.float32)
@@ -208,20 +208,20 @@ class LaMoReplayBuffer:
             },
             batch_size=[idx.numel()],
         )
-        self.generator = torch.Generator().manual_seed(self.seed)
-        self.sampler = SegmentSampler(kept.starts, lengths, self.context_len, self.generator)
-        self.replay_buffer = ReplayBuffer(
-            storage=SegmentStorage(self.storage_data),
-            sampler=self.sampler,
-            batch_size=self.batch_size,
-            collate_fn=lambda x: x,
-        )
-        self.episode_lengths = lengths
+        self._sample_segments_of(kept)
         self.obs_dim = int(obs.shape[-1])
         self.act_dim = int(act.shape[-1])
         self.obs_shape = (self.obs_dim,)
 
     num_actions: int | None = None  # continuous actions
+
+    def _sample_segments_of(self, kept) -> None:
+        """The seeded segment sampler over the kept episodes of :attr:`storage_data`, in a ReplayBuffer."""
+        self.generator = torch.Generator().manual_seed(self.seed)
+        self.sampler = SegmentSampler(kept.starts, kept.lengths, self.context_len, self.generator)
+        self.replay_buffer = ReplayBuffer(storage=SegmentStorage(self.storage_data), sampler=self.sampler,
+                                          batch_size=self.batch_size, collate_fn=lambda x: x)
+        self.episode_lengths = kept.lengths
 
     @property
     def max_timestep(self) -> int:

@@ -30,13 +30,12 @@ from pathlib import Path
 import numpy as np
 import torch
 from tensordict import TensorDict
-from torchrl.data import ReplayBuffer
 
 from .._utils.io import atomic_write_json
 from .._utils.paths import cache_root
 from ..envs.tasks import Task
 from ._staging import move_into_place, remove_stale_staging, staging_dir
-from .buffer import LaMoReplayBuffer, SegmentSampler, SegmentStorage
+from .buffer import LaMoReplayBuffer
 from .episodes import episode_column, keep_episodes, returns_to_go
 from .errors import DatasetCorruptError, InvalidDataError, read_json, reason
 from .loader import _fingerprint, _regenerate_hint, open_minari
@@ -206,7 +205,7 @@ class FrameReplayBuffer(LaMoReplayBuffer):
         self._frames_np = fd.frames.numpy() if isinstance(fd.frames, torch.Tensor) else np.asarray(fd.frames)
         data = fd.transitions
         kept = keep_episodes(episode_column(data), ratio, seed)
-        idx, lengths = kept.index, kept.lengths
+        idx = kept.index
         self.kept_episode_ids = kept.ids
         self.source_num_episodes, self.source_num_transitions = kept.source_num_episodes, kept.source_num_transitions
         rtg, self.episode_returns = returns_to_go(torch.as_tensor(data["next", "reward"][idx]), kept)
@@ -217,11 +216,7 @@ class FrameReplayBuffer(LaMoReplayBuffer):
             "return_to_go": (rtg / self.return_scale).float().unsqueeze(-1),
             "timestep": torch.as_tensor(data["step"][idx]).long().clamp(max=self.max_ep_len - 1),
         }, batch_size=[idx.numel()])
-        self.generator = torch.Generator().manual_seed(self.seed)
-        self.sampler = SegmentSampler(kept.starts, lengths, self.context_len, self.generator)
-        self.replay_buffer = ReplayBuffer(storage=SegmentStorage(self.storage_data), sampler=self.sampler,
-                                          batch_size=self.batch_size, collate_fn=lambda x: x)
-        self.episode_lengths = lengths
+        self._sample_segments_of(kept)
         self.obs_shape = (self.frame_stack, *FRAME_SHAPE)
         self.obs_dim = int(np.prod(self.obs_shape))
         self.act_dim = int(fd.num_actions)
