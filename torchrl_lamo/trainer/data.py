@@ -21,8 +21,9 @@ import json
 from .._utils.errors import UsageError
 from ..datasets import LaMoReplayBuffer
 from ..datasets.fingerprint import data_fingerprint
-from ..datasets.frames import FrameReplayBuffer
-from ..datasets.resolve import ensure_dataset, resolve_dataset
+from ..datasets.frame_buffer import FrameReplayBuffer
+from ..data_making.ensure import ensure_dataset
+from ..datasets.resolve import resolve_dataset
 from ..envs.tasks import Task, get_task
 
 __all__ = ["load_offline_data", "small_data_warning", "env_dims", "DataChangedError", "DataMismatchError"]
@@ -64,7 +65,7 @@ def load_offline_data(dataset: str, task: Task, *, ratio: float, seed: int, cont
     if pinned and resolved is not None:
         _check_same_id(pinned, resolved, dataset, run_path)
     env_check = _check_recorded_env(resolved, dataset, task)
-    # Atari: single frames stacked at sampling time (FrameReplayBuffer, torchrl_lamo/datasets/frames.py)
+    # Atari: single frames stacked at sampling time (FrameReplayBuffer, torchrl_lamo/datasets/frame_buffer.py)
     buffer_cls = FrameReplayBuffer if task.is_atari else LaMoReplayBuffer
     rb = buffer_cls(name, ratio=ratio, seed=seed, context_len=context_len, batch_size=batch_size,
                     allow_download=generate_transitions is None)

@@ -28,123 +28,18 @@ import os
 import time
 from contextlib import contextmanager
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 
-from .._utils.runtime import num_threads
 from ..envs.tasks import Task, get_task
-from ._staging import move_into_place, remove_stale_staging, staging_dir
-from .errors import DataRootError
-from .resolve import generated_dataset_id, minari_root
-
-if TYPE_CHECKING:  # the SAC module is imported only when a policy is needed
-    from .behavior import BatchedPolicy
+from ..datasets._staging import move_into_place, remove_stale_staging, staging_dir
+from ..datasets.errors import DataRootError
+from ..datasets.resolve import generated_dataset_id, minari_root
+from .minari_writing import using_minari_root
+from .mujoco_rollouts import collect_episodes
 
 __all__ = ["generate_dataset", "collect_episodes", "using_minari_root", "check_data_root", "MAX_NUM_ENVS"]
-
-
-@contextmanager
-def using_minari_root(path: str | os.PathLike):
-    """Point Minari at another datasets root (``MINARI_DATASETS_PATH``) for a block; restored after."""
-    old = os.environ.get("MINARI_DATASETS_PATH")
-    os.environ["MINARI_DATASETS_PATH"] = str(path)
-    try:
-        yield
-    finally:
-        if old is None:
-            os.environ.pop("MINARI_DATASETS_PATH", None)
-        else:
-            os.environ["MINARI_DATASETS_PATH"] = old
-
-
-def collect_episodes(
-    policy: "BatchedPolicy",
-    env_id: str,
-    transitions: int,
-    seed: int = 0,
-    num_envs: int = 32,
-    progress: bool = True,
-    workers: int = 0,
-):
-    """Roll out ``policy`` on ``num_envs`` envs stepped together (a ``gymnasium.vector`` env:
-    in this process, or ``AsyncVectorEnv`` worker processes with ``workers > 0``) until at
-    least ``transitions`` steps of completed episodes are collected.
-
-    Returns a list of :class:`minari.data_collector.EpisodeBuffer` (ids in order
-    of completion, each with its reset seed ``seed * 10**6 + k``). Autoreset is off: a
-    finished env is reset with the next seed of that sequence, so the data do not depend on
-    ``workers``.
-    """
-    import gymnasium as gym
-    from minari.data_collector import EpisodeBuffer
-    from tqdm.auto import tqdm
-
-    gen = torch.Generator().manual_seed(seed)
-    # small batched forward passes: one thread avoids thread-pool stalls on busy cores
-    # (measured 5 ms vs 0.05 ms per call with 2 threads while the other core was loaded)
-    with num_threads(1):
-        return _collect(policy, env_id, transitions, seed, num_envs, progress, gen, gym, EpisodeBuffer, tqdm,
-                        workers)
-
-
-def _collect(policy, env_id, transitions, seed, num_envs, progress, gen, gym, EpisodeBuffer, tqdm, workers):
-    from gymnasium.vector import AutoresetMode
-
-    envs = gym.make_vec(env_id, num_envs=num_envs, vectorization_mode="async" if workers else "sync",
-                        vector_kwargs={"autoreset_mode": AutoresetMode.DISABLED})
-    next_seed = seed * 10**6
-    cur: list[dict] = [{} for _ in range(num_envs)]
-
-    def start(indices, observations):
-        for k, i in enumerate(indices):
-            cur[i] = {"seed": next_seed + k, "obs": [observations[i]], "act": [], "rew": [], "term": [], "trunc": []}
-        return next_seed + len(indices)
-
-    obs, _ = envs.reset(seed=[next_seed + i for i in range(num_envs)])
-    next_seed = start(range(num_envs), obs)
-    done_eps, total = [], 0
-    bar = tqdm(total=transitions, desc=f"generate {env_id}", unit="step", disable=not progress, smoothing=0.05)
-    try:
-        while total < transitions:
-            act = policy.act(obs, gen)
-            new_obs, rew, term, trunc, _ = envs.step(act)
-            finished = []
-            for i in range(num_envs):  # in env order: episode ids and seeds follow it
-                c = cur[i]
-                c["act"].append(act[i])
-                c["rew"].append(float(rew[i]))
-                c["term"].append(bool(term[i]))
-                c["trunc"].append(bool(trunc[i]))
-                c["obs"].append(new_obs[i])
-                if term[i] or trunc[i]:
-                    T = len(c["rew"])
-                    done_eps.append(EpisodeBuffer(
-                        id=len(done_eps), seed=c["seed"], observations=np.stack(c["obs"]).astype(np.float64),
-                        actions=np.stack(c["act"]).astype(np.float32), rewards=list(c["rew"]),
-                        terminations=list(c["term"]), truncations=list(c["trunc"]), infos={}))
-                    total += T
-                    bar.update(min(T, max(0, transitions - (total - T))))
-                    if total >= transitions:
-                        break
-                    finished.append(i)
-            if total >= transitions:
-                break
-            obs = new_obs
-            if finished:
-                mask = np.zeros(num_envs, dtype=bool)
-                mask[finished] = True
-                seeds = [None] * num_envs
-                for k, i in enumerate(finished):
-                    seeds[i] = next_seed + k
-                reset_obs, _ = envs.reset(seed=seeds, options={"reset_mask": mask})
-                obs = np.where(mask[:, None], reset_obs, new_obs)
-                next_seed = start(finished, obs)
-    finally:
-        bar.close()
-        envs.close()
-    return done_eps
 
 
 MAX_NUM_ENVS = 4096
@@ -167,7 +62,7 @@ def _root_fix(root: Path, out_given: bool) -> str:
 def check_data_root(root: str | os.PathLike, out_given: bool = False) -> None:
     """Raise :class:`DataRootError` (one line naming the root and the fix) if datasets cannot be
     written under ``root``: a file, under a file, read-only, no permission. Creates ``root``."""
-    from ._staging import write_problem
+    from ..datasets._staging import write_problem
 
     root = Path(root)
     problem = write_problem(root)
@@ -228,7 +123,7 @@ def _signals_raise(what: str):
     import signal
     import threading
 
-    from .errors import GenerationInterrupted
+    from ..datasets.errors import GenerationInterrupted
 
     def on_term(signum, frame):
         raise GenerationInterrupted(f"{signal.Signals(signum).name} while {what}", 128 + signum)
@@ -248,7 +143,7 @@ def _request(task: Task, seed: int, transitions: int, policy_file, num_envs: int
     """What a generation's data depend on, as its ``torchrl_lamo`` metadata records it."""
     if task.is_atari or task.is_kitchen:  # fixed controllers: the id (size, seed) says it all
         return {}
-    from .behavior import policy_path
+    from .behaviour import policy_path
 
     return {"seed": seed, "requested_transitions": transitions,
             "policy_file": str(policy_file or policy_path(task)[0].name), "num_envs": num_envs}
@@ -285,7 +180,7 @@ def generate_dataset(
     Args:
         name: ``"hopper-medium"``, ``"halfcheetah-medium"``, ``"walker2d-medium"``, ``"reacher2d-medium"``,
             an Atari ``"<game>-medium"`` or ``"kitchen-complete"`` / ``"kitchen-partial"`` /
-            ``"kitchen-mixed"`` (the scripted Kitchen controller, :mod:`torchrl_lamo.datasets.kitchen`).
+            ``"kitchen-mixed"`` (the scripted Kitchen controller, :mod:`torchrl_lamo.data_making.kitchen_controller`).
         transitions: minimum number of transitions (whole episodes are kept); default the task's
             canonical size (1,000,000; Kitchen: the Minari port's, e.g. kitchen-partial 136,950).
         seed: seed of the episode resets and of the action noise.
@@ -322,8 +217,8 @@ def _generate(name, transitions, seed, out, policy_file, num_envs, dataset_id, p
               exist_ok: bool = False) -> tuple[Path, bool]:
     """``generate_dataset``; returns ``(path, generated_now)``. ``exist_ok``: an existing dataset of
     the same generation is returned instead of raising ``FileExistsError``."""
-    from .errors import DatasetExistsError, reason
-    from .resolve import has_generator
+    from ..datasets.errors import DatasetExistsError, reason
+    from ..datasets.resolve import has_generator
 
     task: Task = get_task(name)
     if not has_generator(task):
@@ -345,14 +240,14 @@ def _generate(name, transitions, seed, out, policy_file, num_envs, dataset_id, p
         return existing, False
     policy = card = st_path = None
     if not (task.is_atari or task.is_kitchen):
-        from .behavior import load_policy, load_policy_card, policy_path
+        from .behaviour import load_policy, load_policy_card, policy_path
 
         policy = load_policy(task, policy_file)
         st_path, card_path = policy_path(task)
         card = load_policy_card(task) if policy_file is None and Path(card_path).exists() else {}
     check_data_root(root, out_given=out is not None)
     _check_free_space(root, task, transitions, policy, out_given=out is not None)
-    from ._staging import target_lock
+    from ..datasets._staging import target_lock
 
     def waiting(holder):
         _say(f"{_NOTE}: {holder} is generating {dataset_id} into {root}; waiting for it (Ctrl-C to stop)...")
@@ -363,9 +258,9 @@ def _generate(name, transitions, seed, out, policy_file, num_envs, dataset_id, p
             return existing, False
         remove_stale_staging(root)  # left by a killed generation (dead pid); a live run's folder is kept
         try:
-            if task.is_atari:  # a RAM controller, single-frame Minari data (torchrl_lamo/datasets/atari.py)
+            if task.is_atari:  # a RAM controller, single-frame Minari data (torchrl_lamo/data_making/atari_controllers.py)
                 _generate_atari(task, transitions, seed, root, final, dataset_id, progress, request)
-            elif task.is_kitchen:  # a scripted controller, dict observations (torchrl_lamo/datasets/kitchen.py)
+            elif task.is_kitchen:  # a scripted controller, dict observations (torchrl_lamo/data_making/kitchen_controller.py)
                 _generate_kitchen(task, transitions, seed, root, final, dataset_id, progress, request)
             else:
                 _generate_mujoco(task, transitions, seed, root, final, dataset_id, progress, request, policy,
@@ -381,7 +276,7 @@ def _generate(name, transitions, seed, out, policy_file, num_envs, dataset_id, p
 
 def _existing(final: Path, request: dict, exist_ok: bool, appeared: bool) -> Path | None:
     """``final`` if it exists and may be used; raises ``FileExistsError`` if it exists and may not."""
-    from .errors import DatasetExistsError
+    from ..datasets.errors import DatasetExistsError
 
     if not final.exists():
         return None
@@ -424,7 +319,7 @@ def _generate_mujoco(task, transitions, seed, root, final, dataset_id, progress,
                     algorithm_name="SAC (TorchRL SACLoss), stopped at D4RL-medium level",
                     author="torchrl-lamo",
                     author_email="n/a",
-                    code_permalink="torchrl_lamo/datasets/generate.py",
+                    code_permalink="torchrl_lamo/data_making/generate.py",
                     ref_min_score=task.ref_min_score,
                     ref_max_score=task.ref_max_score,
                     description=(
@@ -466,7 +361,7 @@ def _move_dataset(root: Path, tmp_root: Path, final: Path, dataset_id: str, keep
         if ns and ns not in list_local_namespaces():
             create_namespace(ns)
     if final.exists():  # a writer that does not take the lock (an older version, another tool)
-        from .errors import DatasetExistsError
+        from ..datasets.errors import DatasetExistsError
 
         differs = _differs(final, request)
         if differs is None:
@@ -483,7 +378,7 @@ def _move_dataset(root: Path, tmp_root: Path, final: Path, dataset_id: str, keep
 
 def _generate_atari(task: Task, transitions: int, seed: int, root: Path, final: Path, dataset_id: str,
                     progress: bool, request: dict) -> None:
-    from .atari import generate_atari_dataset
+    from .atari_controllers import generate_atari_dataset
 
     keep: list[Path] = []
     with staging_dir(root, "torchrl_lamo", keep) as tmp_root:
@@ -493,7 +388,7 @@ def _generate_atari(task: Task, transitions: int, seed: int, root: Path, final: 
 
 def _generate_kitchen(task: Task, transitions: int, seed: int, root: Path, final: Path, dataset_id: str,
                       progress: bool, request: dict) -> None:
-    from .kitchen import generate_kitchen_dataset
+    from .kitchen_controller import generate_kitchen_dataset
 
     keep: list[Path] = []
     with staging_dir(root, "torchrl_lamo", keep) as tmp_root:  # written aside, then one rename

@@ -40,7 +40,7 @@ An episode that completes all four ends with a termination (the env's), the othe
 280-step limit. :func:`collect_kitchen_episodes` records them as Minari ``EpisodeBuffer`` s with
 the env's dict observation (``observation`` 59, ``achieved_goal``/``desired_goal`` dicts per task);
 :func:`generate_kitchen_dataset` writes them (the caller stages the folder and renames it into
-place, :func:`torchrl_lamo.datasets.generate.generate_dataset`).
+place, :func:`torchrl_lamo.data_making.generate_dataset`).
 """
 from __future__ import annotations
 
@@ -312,7 +312,7 @@ def generate_kitchen_dataset(task, transitions: int, seed: int, dataset_id: str,
 
     import minari
 
-    from .generate import using_minari_root
+    from .minari_writing import using_minari_root
 
     full = FULL_PLAN_PROBABILITY[task.name]
     t0 = time.time()
@@ -329,13 +329,13 @@ def generate_kitchen_dataset(task, transitions: int, seed: int, dataset_id: str,
             observation_space=obs_space, action_space=act_space,
             algorithm_name=f"scripted end-effector controller (damped least squares), action noise {noise}; "
                            f"all four subtasks in {full:.0%} of the episodes, a random subset else",
-            author="torchrl-lamo", author_email="n/a", code_permalink="torchrl_lamo/datasets/kitchen.py",
+            author="torchrl-lamo", author_email="n/a", code_permalink="torchrl_lamo/data_making/kitchen_controller.py",
             ref_min_score=task.ref_min_score, ref_max_score=task.ref_max_score,
             description=(f"{task.name}-style data on FrankaKitchen-v1 (tasks microwave, kettle, light switch, "
                          "slide cabinet): a scripted end-effector controller opens the microwave, pushes the kettle "
                          "to the top-left burner, turns on the light and opens the slide cabinet; "
                          f"{full:.0%} of the episodes attempt all four, the others a random subset. Dict "
-                         "observations as D4RL/kitchen/*; torchrl_lamo/datasets/kitchen.py."),
+                         "observations as D4RL/kitchen/*; torchrl_lamo/data_making/kitchen_controller.py."),
         )
         ds.storage.update_metadata({"torchrl_lamo": json.dumps({
             "task": task.name, "seed": seed, "reset_seeds": f"{seed * 10**6}..",

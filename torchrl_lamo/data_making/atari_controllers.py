@@ -1,5 +1,8 @@
 """Atari "medium" data: documented RAM-reading controllers, mixed with epsilon-random actions.
 
+(One file of ~440 lines on purpose: the RAM map below, the controllers that read it and the
+episodes they record are checked against each other, and read together.)
+
 The paper's Atari data (d4rl-atari: slices of DQN replay) can no longer be downloaded, and a
 DQN or PPO agent does not reach a medium level in a few CPU hours here, so the behaviour
 policies are small hand-written controllers that read the emulator RAM (the positions the
@@ -30,7 +33,7 @@ Episode ``k`` of a dataset with seed ``s`` resets with seed ``s * 10**6 + k`` an
 epsilon coin flips and random actions from ``numpy.random.default_rng([s, k])``, so every
 episode replays exactly from its recorded seed. The card of each controller (its settings, its
 return over 20 episodes and the command that reproduces it) is committed as
-``torchrl_lamo/datasets/policies/<game>-medium.json``
+``torchrl_lamo/data_making/policies/<game>-medium.json``
 (``python -m torchrl_lamo.datasets controller-card breakout``).
 """
 from __future__ import annotations
@@ -359,7 +362,7 @@ def write_controller_card(task: Task | str, episodes: int = 20, seed: int = 10_0
         "kind": "ram-controller",
         "controller": asdict(ctrl),
         "description": "hand-written controller reading the emulator RAM, epsilon-random actions "
-                       "(torchrl_lamo/datasets/atari.py)",
+                       "(torchrl_lamo/data_making/atari_controllers.py)",
         "env_settings": ATARI_SETTINGS,
         "eval": {"episodes": int(episodes), "reset_seeds": f"{seed * 10**6}..{seed * 10**6 + episodes - 1}",
                  "return_mean": float(rets.mean()), "return_std": float(rets.std()),
@@ -391,7 +394,7 @@ def generate_atari_dataset(task: Task, transitions: int, seed: int, final: Path,
     import minari
 
     from ..envs.atari import ATARI_SETTINGS, make_atari_env
-    from .generate import using_minari_root
+    from .minari_writing import using_minari_root
 
     ctrl = get_controller(task, epsilon)
     env = make_atari_env(task, frame_stack=1)
@@ -412,7 +415,7 @@ def generate_atari_dataset(task: Task, transitions: int, seed: int, final: Path,
                         observation_space=obs_space, action_space=act_space,
                         algorithm_name=f"RAM controller ({task.name}), epsilon {ctrl.epsilon}",
                         author="torchrl-lamo", author_email="n/a",
-                        code_permalink="torchrl_lamo/datasets/atari.py",
+                        code_permalink="torchrl_lamo/data_making/atari_controllers.py",
                         ref_min_score=task.ref_min_score, ref_max_score=task.ref_max_score,
                         description=(f"d4rl-atari-style {task.name}-medium data on {task.env_id} (DQN preprocessing, "
                                      "single grey 84x84 frames, stack them at sampling time): a RAM-reading "
