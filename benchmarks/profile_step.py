@@ -747,7 +747,8 @@ def write_markdown(r: dict, path: Path) -> None:
 
 
 def main(argv=None) -> dict:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(allow_abbrev=False, description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--parts", default="profile,adamw,compile,threads,eval,merge")
     p.add_argument("--targets", default="gpt2,smol,eval", help="profile targets")
     p.add_argument("--threads", type=int, default=1)

@@ -269,15 +269,23 @@ def test_results_record_the_corpus_actually_used(data_root, lamo, tmp_path):
 def test_ablations_are_one_flag_away(data_root, lamo, tmp_path):
     from torchrl_lamo.trainer.config import parse_config
 
+    from torchrl_lamo.trainer.config import UsageError
+
     for name, values in lamo.ABLATIONS.items():
-        cfg = parse_config(lamo.Config, lamo.PRESETS, ["--preset", "smoke", "--ablation", name],
-                           ablations=lamo.ABLATIONS)
+        argv = ["--preset", "smoke", "--ablation", name]
+        if values.get("lm_weight", 0) > 0 or values.get("pretrained"):
+            # the smoke preset's random gpt2-tiny has no tokenizer and no pre-trained weights: an ablation
+            # that needs either is refused before any work, in one line
+            with pytest.raises(UsageError, match="tokenizer|without pre-trained weights"):
+                parse_config(lamo.Config, lamo.PRESETS, argv, ablations=lamo.ABLATIONS)
+            continue
+        cfg = parse_config(lamo.Config, lamo.PRESETS, argv, ablations=lamo.ABLATIONS)
         assert cfg.ablation == name and all(getattr(cfg, k) == v for k, v in values.items()), name
         assert cfg.steps == lamo.PRESETS["smoke"]["steps"]  # the budget stays the preset's
     # explicit flags win over the ablation
-    cfg = parse_config(lamo.Config, lamo.PRESETS, ["--preset", "smoke", "--ablation", "lm1", "--lm-weight", "0.5"],
+    cfg = parse_config(lamo.Config, lamo.PRESETS, ["--preset", "smoke", "--ablation", "full", "--finetune", "lora"],
                        ablations=lamo.ABLATIONS)
-    assert cfg.lm_weight == 0.5
+    assert cfg.finetune == "lora" and cfg.ablation == "full"
     base = lamo.main(SMOKE + ["--out", str(tmp_path / "base"), "--steps", "3", "--eval-every", "3"])
     full = lamo.main(SMOKE + ["--out", str(tmp_path / "full"), "--steps", "3", "--eval-every", "3",
                               "--ablation", "full"])

@@ -145,8 +145,9 @@ def test_submitit_local_executor_same_table(grid, local_summary, tmp_path):
 
 def test_rerun_skips_finished_cells(grid, local_summary):
     out, local = local_summary
-    mtimes = {p: p.stat().st_mtime_ns for p in out.rglob("*") if p.is_file() and p.name != "sweep_summary.json"
-              and p.name != "sweep_summary.md"}
+    # the summary and the sweep's own lock file are rewritten by every sweep, by design
+    mtimes = {p: p.stat().st_mtime_ns for p in out.rglob("*") if p.is_file()
+              and p.name not in ("sweep_summary.json", "sweep_summary.md", ".sweep.lock")}
     again = main([str(grid), "--out", str(out)])
     assert [c["status"] for c in again["cells"]] == ["skipped", "skipped"]
     assert [c["attempts"] for c in again["cells"]] == [0, 0]
