@@ -95,6 +95,7 @@ def main(out: str, strategy: str = "ddp") -> None:
     (report_dir / f"rank{dist.rank}.json").write_text(json.dumps(record))
     if run is not None:
         run.close()
+    del loss, trainer  # the DDP reducer holds the process group: release it before leaving the group
     dist.destroy()
 
 

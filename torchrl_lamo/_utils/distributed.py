@@ -219,6 +219,9 @@ class DistInfo:
             import torch.distributed as dist
 
             if dist.is_initialized():
+                # Every rank leaves together: a rank that tears down its gloo group while a peer
+                # is still inside a collective (or gone) blocks in the group's destructor.
+                dist.barrier()
                 dist.destroy_process_group()
 
 
