@@ -92,7 +92,7 @@ def main(argv=None) -> dict:
 
     # ---- model: TorchRL's DTActor in a ProbabilisticActor with a TanhDelta head (as TorchRL's example)
     transformer = dict(n_embd=cfg.n_embd, n_layer=cfg.n_layer, n_head=cfg.n_head, n_inner=cfg.n_inner,
-                       activation="relu", n_positions=1024, resid_pdrop=cfg.dropout, attn_pdrop=cfg.dropout)
+                       activation="relu", n_positions=DT_POSITIONS, resid_pdrop=cfg.dropout, attn_pdrop=cfg.dropout)
     net = DTActor(state_dim=data.obs_dim, action_dim=data.act_dim, transformer_config=transformer)
     spec = Bounded(low=-torch.ones(data.act_dim), high=torch.ones(data.act_dim), shape=(data.act_dim,))
     actor = ProbabilisticActor(
