@@ -30,6 +30,7 @@ from tensordict import TensorDict
 from torchrl.data import ReplayBuffer, TensorStorage
 from torchrl.data.replay_buffers.samplers import Sampler
 
+from .._utils.errors import UsageError
 from .._utils.io import atomic_torch_save
 from ..envs.tasks import Task
 from .episodes import episode_column, keep_episodes, returns_to_go, subsample_episodes
@@ -37,13 +38,31 @@ from .errors import DatasetCorruptError, safe_torch_load
 from .loader import check_values, load_minari_tensordict
 from .resolve import ResolvedDataset, resolve_dataset
 
-__all__ = ["LaMoReplayBuffer", "SegmentSampler", "SegmentStorage", "subsample_episodes"]
+__all__ = ["LaMoReplayBuffer", "SegmentSampler", "FullWindowSampler", "SegmentStorage", "SAMPLING_SCHEMES",
+           "subsample_episodes"]
 
 SAMPLE_KEYS = ("observation", "action", "return_to_go", "timestep")
 
+SAMPLING_SCHEMES = {
+    "lamo-mujoco": "ratio: whole trajectories drawn uniformly without replacement; segments: a trajectory "
+                   "with probability proportional to its length, a start uniform in it, the tail left-padded "
+                   "(LaMo's D4RL code, the Decision Transformer's gym sampler)",
+    "lamo-atari": "ratio: whole trajectories drawn with probability proportional to their length, without "
+                  "replacement; segments: a trajectory of at least K steps with probability proportional to its "
+                  "length, then one of its full K-step windows uniformly; shorter trajectories are kept but "
+                  "never sampled (LaMo's Atari buffer)",
+}
+"""The data-sampling schemes, by the name a buffer's :meth:`~LaMoReplayBuffer.info` records
+(``Task.sampling`` names each task's: its reference code's)."""
+
+
+class ContextTooLongError(UsageError):
+    """``lamo-atari`` sampling: no kept trajectory holds a full ``K``-step window."""
+
 
 class SegmentSampler(Sampler):
-    """Draws ``K``-step segments the way the LaMo/DT reference code does.
+    """Draws ``K``-step segments the way LaMo's MuJoCo (D4RL) code and the DT gym code do
+    (the ``lamo-mujoco`` scheme; LaMo's Atari code draws full windows: :class:`FullWindowSampler`).
 
     A trajectory is chosen with probability proportional to its length and a start
     step ``s`` uniformly in it; the segment is steps ``s .. min(s + K, len) - 1``,
@@ -107,6 +126,41 @@ class SegmentSampler(Sampler):
                                       f"generator state); {fix}") from err
 
 
+class FullWindowSampler(SegmentSampler):
+    """Full ``K``-step windows, as LaMo's Atari buffer draws them (the ``lamo-atari`` scheme).
+
+    A trajectory of at least ``K`` steps is chosen with probability proportional to its length
+    (one uniform draw over their transitions), then a start ``s`` uniformly in ``0 .. len - K``:
+    the segment is steps ``s .. s + K - 1`` of that trajectory, never padded (``mask`` all True).
+    Trajectories shorter than ``K`` are never drawn (the reference right-pads them instead; here a
+    batch never holds padding). The reference's start is ``floor(u * (len - K))``, which never
+    draws the last window (``s = len - K``) and so never trains on a trajectory's last step; this
+    sampler includes it. Same arguments as :class:`SegmentSampler`.
+    """
+
+    def __init__(self, episode_starts: torch.Tensor, episode_lengths: torch.Tensor, context_len: int,
+                 generator: torch.Generator):
+        super().__init__(episode_starts, episode_lengths, context_len, generator)
+        self.eligible = torch.nonzero(self.lengths >= self.K).squeeze(1)
+        if self.eligible.numel() == 0:
+            raise ContextTooLongError(
+                f"context_len {self.K} is longer than every kept trajectory (the longest has "
+                f"{int(self.lengths.max())} steps), so the lamo-atari sampling has no full window to draw; "
+                "lower --context-len or keep more trajectories (--ratio)")
+        self.num_short = int(self.lengths.numel() - self.eligible.numel())
+        self.eligible_ends = torch.cumsum(self.lengths[self.eligible], 0)
+        self.eligible_total = int(self.eligible_ends[-1])
+
+    def sample(self, storage, batch_size: int):
+        u = torch.randint(self.eligible_total, (batch_size,), generator=self.generator)
+        traj = self.eligible[torch.searchsorted(self.eligible_ends, u, right=True)]
+        windows = self.lengths[traj] - self.K + 1
+        si = (torch.rand(batch_size, generator=self.generator, dtype=torch.float64) * windows).long()
+        index = (self.starts[traj] + si).unsqueeze(1) + self._arange
+        mask = torch.ones(batch_size, self.K, dtype=torch.bool)
+        return index, {"mask": mask, "trajectory": traj, "start": si}
+
+
 class SegmentStorage(TensorStorage):
     """A :class:`~torchrl.data.TensorStorage` whose ``get`` gathers with ``index_select``.
 
@@ -126,8 +180,18 @@ class SegmentStorage(TensorStorage):
         return super().get(index)
 
 
+def check_sampling(sampling: str | None) -> None:
+    if sampling is not None and sampling not in SAMPLING_SCHEMES:
+        raise UsageError(f"unknown sampling scheme {sampling!r}; use one of {', '.join(SAMPLING_SCHEMES)} "
+                         "(or leave it out for the task's own)")
+
+
 class LaMoReplayBuffer:
-    """Offline MuJoCo data for LaMo: ratio subsampling + K-step segment sampling.
+    """Offline data for LaMo: ratio subsampling + K-step segment sampling.
+
+    How trajectories are kept and segments drawn is the ``sampling`` scheme
+    (:data:`SAMPLING_SCHEMES`), by default the task's (``Task.sampling``: ``lamo-mujoco`` for the
+    vector tasks, uniform whole trajectories and left-padded tails), recorded by :meth:`info`.
 
     Args:
         dataset: a dataset name (``"hopper-medium"``), a Minari id, a Minari dataset
@@ -140,6 +204,7 @@ class LaMoReplayBuffer:
         max_ep_len: timesteps are clamped to ``max_ep_len - 1`` (default: the task's).
         task: a :class:`~torchrl_lamo.envs.Task` when it cannot be inferred.
         allow_download: let name resolution try the Minari remote.
+        sampling: a name of :data:`SAMPLING_SCHEMES` (default: the task's, else ``lamo-mujoco``).
 
     Attributes:
         obs_loc, obs_scale: float32 [obs_dim] mean and std (+1e-6) of the kept observations.
@@ -166,9 +231,11 @@ class LaMoReplayBuffer:
         max_ep_len: int | None = None,
         task: Task | None = None,
         allow_download: bool = True,
+        sampling: str | None = None,
     ):
         if not isinstance(ratio, (int, float)) or isinstance(ratio, bool) or not (0.0 < float(ratio) <= 1.0):
             raise ValueError(f"ratio must be a number in (0, 1], got {ratio!r}")
+        check_sampling(sampling)
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
         if isinstance(dataset, TensorDict):
@@ -187,8 +254,9 @@ class LaMoReplayBuffer:
         self.return_scale = float(return_scale)
         self.max_ep_len = int(max_ep_len)
         self.ratio, self.seed, self.context_len, self.batch_size = float(ratio), int(seed), int(context_len), int(batch_size)
+        self.sampling = sampling or (task.sampling if task is not None else self.default_sampling)
 
-        kept = keep_episodes(episode_column(data), ratio, seed)
+        kept = self._keep(data)
         idx = kept.index
         self.kept_episode_ids = kept.ids
         self.source_num_episodes, self.source_num_transitions = kept.source_num_episodes, kept.source_num_transitions
@@ -214,11 +282,18 @@ class LaMoReplayBuffer:
         self.obs_shape = (self.obs_dim,)
 
     num_actions: int | None = None  # continuous actions
+    default_sampling = "lamo-mujoco"  # without a task
+
+    def _keep(self, data):
+        """The kept episodes of the loaded ``data``: the ratio draw of :attr:`sampling`."""
+        return keep_episodes(episode_column(data), self.ratio, self.seed, by_length=self.sampling == "lamo-atari")
 
     def _sample_segments_of(self, kept) -> None:
-        """The seeded segment sampler over the kept episodes of :attr:`storage_data`, in a ReplayBuffer."""
+        """The seeded segment sampler of :attr:`sampling` over the kept episodes of :attr:`storage_data`,
+        in a ReplayBuffer."""
         self.generator = torch.Generator().manual_seed(self.seed)
-        self.sampler = SegmentSampler(kept.starts, kept.lengths, self.context_len, self.generator)
+        sampler_cls = FullWindowSampler if self.sampling == "lamo-atari" else SegmentSampler
+        self.sampler = sampler_cls(kept.starts, kept.lengths, self.context_len, self.generator)
         self.replay_buffer = ReplayBuffer(storage=SegmentStorage(self.storage_data), sampler=self.sampler,
                                           batch_size=self.batch_size, collate_fn=lambda x: x)
         self.episode_lengths = kept.lengths
@@ -299,6 +374,9 @@ class LaMoReplayBuffer:
             "normalized_score": self.normalized_score,
             "return_scale": self.return_scale,
             "context_len": self.context_len,
+            "sampling": self.sampling,
+            "sampling_detail": SAMPLING_SCHEMES[self.sampling],
+            "trajectories_shorter_than_context": int((self.episode_lengths < self.context_len).sum()),
             "kept_episode_ids": self.kept_episode_ids,
         }
 

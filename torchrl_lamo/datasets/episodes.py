@@ -3,7 +3,8 @@
 and :class:`~torchrl_lamo.datasets.TransitionSampler` share.
 
 The loader stores episodes contiguously, step 0 first, so an episode is a run of equal
-``episode`` ids. :func:`keep_episodes` picks whole episodes (a seeded fraction, or given ids)
+``episode`` ids. :func:`keep_episodes` picks whole episodes (a seeded fraction, uniformly or
+length-weighted, or given ids)
 and returns the rows to gather; :func:`returns_to_go` sums each kept episode's rewards from
 ``t`` to its end.
 
@@ -28,9 +29,16 @@ def episode_column(data) -> torch.Tensor:
     return torch.as_tensor(episode.as_tensor() if hasattr(episode, "as_tensor") else episode).reshape(-1)
 
 
-def subsample_episodes(num_episodes: int, ratio: float, seed: int) -> torch.Tensor:
+def subsample_episodes(num_episodes: int, ratio: float, seed: int,
+                       weights: torch.Tensor | None = None) -> torch.Tensor:
     """Indices (sorted) of a seeded random fraction ``ratio`` of ``num_episodes``
-    whole trajectories: ``max(1, floor(ratio * num_episodes))`` of them."""
+    whole trajectories: ``max(1, floor(ratio * num_episodes))`` of them.
+
+    ``weights=None``: uniformly, without replacement (``randperm``; LaMo's MuJoCo script,
+    ``random.sample``). ``weights`` [num_episodes] (the lengths, for LaMo's Atari buffer): drawn
+    one after another with probability proportional to the weights of those not yet drawn, without
+    replacement (``torch.multinomial(weights, n, replacement=False)``, the scheme of numpy's
+    ``choice(p=..., replace=False)`` that the Atari reference calls)."""
     if not isinstance(ratio, (int, float)) or isinstance(ratio, bool) or not (0.0 < float(ratio) <= 1.0):
         raise ValueError(f"ratio must be a number in (0, 1], got {ratio!r}")
     if num_episodes < 1:
@@ -39,7 +47,12 @@ def subsample_episodes(num_episodes: int, ratio: float, seed: int) -> torch.Tens
     if n_keep >= num_episodes:
         return torch.arange(num_episodes)
     g = torch.Generator().manual_seed(int(seed))
-    return torch.randperm(num_episodes, generator=g)[:n_keep].sort().values
+    if weights is None:
+        return torch.randperm(num_episodes, generator=g)[:n_keep].sort().values
+    weights = torch.as_tensor(weights, dtype=torch.float64).reshape(-1)
+    if weights.numel() != num_episodes or not bool((weights > 0).all()):
+        raise ValueError(f"weights must be {num_episodes} positive numbers")
+    return torch.multinomial(weights, n_keep, replacement=False, generator=g).sort().values
 
 
 @dataclass(frozen=True)
@@ -61,9 +74,10 @@ class KeptEpisodes:
 
 
 def keep_episodes(episode: torch.Tensor, ratio: float = 1.0, seed: int = 0,
-                  ids: list[int] | None = None) -> KeptEpisodes:
+                  ids: list[int] | None = None, by_length: bool = False) -> KeptEpisodes:
     """The episodes of the id column ``episode`` kept by :func:`subsample_episodes` (``ratio``,
-    ``seed``), or exactly those with the given ``ids`` (in that order)."""
+    ``seed``; uniformly, or with probability proportional to their lengths when ``by_length``),
+    or exactly those with the given ``ids`` (in that order)."""
     n = episode.shape[0]
     change = torch.ones(n, dtype=torch.bool)
     change[1:] = episode[1:] != episode[:-1]
@@ -71,7 +85,7 @@ def keep_episodes(episode: torch.Tensor, ratio: float = 1.0, seed: int = 0,
     all_lengths = torch.diff(torch.cat([all_starts, torch.tensor([n])]))
     all_ids = episode[all_starts]
     if ids is None:
-        keep = subsample_episodes(all_starts.numel(), ratio, seed)
+        keep = subsample_episodes(all_starts.numel(), ratio, seed, weights=all_lengths if by_length else None)
     else:
         position = {int(e): i for i, e in enumerate(all_ids.tolist())}
         if len(position) != all_starts.numel():

@@ -5,7 +5,10 @@ after ratio subsampling and preprocessing: every array of its kept transitions (
 observations, actions, scaled returns-to-go, timesteps), the kept episodes' ids and lengths,
 and the normalisation statistics. Two buffers with the same fingerprint feed a model the same
 numbers, whatever the dataset's id or path; a dataset regenerated or replaced under the same id,
-another ratio, seed or return scale all give another fingerprint.
+another ratio, seed, return scale or sampling scheme all give another fingerprint (the
+``lamo-mujoco`` scheme adds nothing to the hash: the fingerprints of runs made before the schemes
+existed, all of which sampled that way, stay valid; a run on Atari made then does not resume under
+``lamo-atari``, it stops with :class:`~torchrl_lamo.trainer.data.DataChangedError`).
 
 Atari's :class:`~torchrl_lamo.datasets.FrameReplayBuffer` keeps its frames memory-mapped (gigabytes):
 its transitions are hashed whole, its frames at up to :data:`FRAME_SAMPLES` evenly spaced indices
@@ -52,6 +55,9 @@ def data_fingerprint(buffer) -> str:
     _update(h, "obs_loc", torch.as_tensor(buffer.obs_loc))
     _update(h, "obs_scale", torch.as_tensor(buffer.obs_scale))
     h.update(f"return_scale:{float(buffer.return_scale)!r};".encode())
+    sampling = getattr(buffer, "sampling", "lamo-mujoco")
+    if sampling != "lamo-mujoco":  # the scheme every fingerprint before the schemes had: those stay valid
+        h.update(f"sampling:{sampling};".encode())
     frames = getattr(buffer, "_frames_np", None)
     if frames is not None:
         n = int(frames.shape[0])

@@ -14,7 +14,9 @@ grey 84 x 84 with the same OpenCV calls as gymnasium's ``AtariPreprocessing``) i
 
 A 1M-transition dataset is ~7.1 GB of frames (HDF5) plus ~7.1 GB of cache; the stack is never
 stored. :class:`FrameReplayBuffer` is :class:`~torchrl_lamo.datasets.LaMoReplayBuffer` for these
-data: ratio subsampling of whole trajectories, the same :class:`SegmentSampler`, and a batch
+data, with LaMo's Atari sampling by default (``sampling="lamo-atari"``: whole trajectories kept
+with probability proportional to their length, without replacement, and full ``K``-step windows,
+:class:`~torchrl_lamo.datasets.buffer.FullWindowSampler`), and a batch
 whose ``observation`` is ``uint8 [B, K, S, 84, 84]``: for step ``t`` the frames
 ``t-S+1 .. t`` of its episode, oldest first, the episode's first frame repeated before its start
 (gymnasium's ``FrameStackObservation(padding_type="reset")``, what the evaluation env does).
@@ -35,8 +37,8 @@ from .._utils.io import atomic_write_json
 from .._utils.paths import cache_root
 from ..envs.tasks import Task
 from ._staging import move_into_place, remove_stale_staging, staging_dir
-from .buffer import LaMoReplayBuffer
-from .episodes import episode_column, keep_episodes, returns_to_go
+from .buffer import LaMoReplayBuffer, check_sampling
+from .episodes import returns_to_go
 from .errors import DatasetCorruptError, InvalidDataError, read_json, reason
 from .loader import _fingerprint, _regenerate_hint, open_minari
 from .resolve import ResolvedDataset, resolve_dataset
@@ -70,10 +72,13 @@ def is_frame_dataset(resolved: ResolvedDataset) -> bool:
 
 class FrameDataset:
     """``frames`` (uint8 [F, 84, 84], memory-mapped), ``transitions`` (TensorDict [N]) and
-    ``num_actions`` of a frame dataset."""
+    ``num_actions`` of a frame dataset; ``source`` says where it came from (``info()["source"]``),
+    ``task`` its task when known."""
 
-    def __init__(self, frames: torch.Tensor, transitions: TensorDict, num_actions: int, dataset_id: str):
+    def __init__(self, frames: torch.Tensor, transitions: TensorDict, num_actions: int, dataset_id: str,
+                 source: str = "frames", task: Task | None = None):
         self.frames, self.transitions, self.num_actions, self.dataset_id = frames, transitions, num_actions, dataset_id
+        self.source, self.task = source, task
 
 
 def _build(ds, resolved: ResolvedDataset, folder: Path) -> dict:
@@ -168,6 +173,10 @@ def load_frame_dataset(name_or_path, allow_download: bool = True) -> FrameDatase
 class FrameReplayBuffer(LaMoReplayBuffer):
     """:class:`~torchrl_lamo.datasets.LaMoReplayBuffer` for frame datasets (Atari).
 
+    ``dataset``: a name, Minari id or path, a :class:`~torchrl_lamo.datasets.ResolvedDataset`, or a
+    :class:`FrameDataset` (:func:`~torchrl_lamo.datasets.dqn_replay.load_dqn_replay` returns one;
+    :meth:`from_dqn_replay` does both steps). Sampling follows LaMo's Atari code by default
+    (``sampling="lamo-atari"``, module docstring); ``sampling="lamo-mujoco"`` gives the MuJoCo scheme.
     Same arguments plus ``frame_stack`` (``S``, 4); same attributes, and a sampled ``[B, K]``
     batch holds ``observation`` uint8 ``[B, K, S, 84, 84]`` (stacked here, see the module
     docstring), ``action`` int64 ``[B, K]`` (the action index), ``return_to_go`` (scale 1 for
@@ -181,16 +190,19 @@ class FrameReplayBuffer(LaMoReplayBuffer):
     """
 
     frame_shape = FRAME_SHAPE
+    default_sampling = "lamo-atari"  # without a task: frames are Atari's
 
     def __init__(self, dataset, ratio: float = 1.0, seed: int = 0, context_len: int = 30, batch_size: int = 128,
                  return_scale: float | None = None, max_ep_len: int | None = None, task: Task | None = None,
-                 allow_download: bool = True, frame_stack: int = 4):
+                 allow_download: bool = True, frame_stack: int = 4, sampling: str | None = None):
         if not isinstance(ratio, (int, float)) or isinstance(ratio, bool) or not (0.0 < float(ratio) <= 1.0):
             raise ValueError(f"ratio must be a number in (0, 1], got {ratio!r}")
+        check_sampling(sampling)
         if batch_size < 1 or frame_stack < 1:
             raise ValueError(f"batch_size and frame_stack must be >= 1, got {batch_size}, {frame_stack}")
         if isinstance(dataset, FrameDataset):
-            fd, self.source = dataset, "frames"
+            fd, self.source = dataset, dataset.source
+            task = task or dataset.task
         else:
             resolved = resolve_dataset(dataset, allow_download=allow_download)
             fd, self.source = load_frame_dataset(resolved), resolved.source
@@ -200,11 +212,12 @@ class FrameReplayBuffer(LaMoReplayBuffer):
         self.return_scale = float(return_scale if return_scale is not None else (task.return_scale if task else 1.0))
         self.max_ep_len = int(max_ep_len if max_ep_len is not None else (task.max_ep_len if task else 27_000))
         self.ratio, self.seed, self.context_len, self.batch_size = float(ratio), int(seed), int(context_len), int(batch_size)
+        self.sampling = sampling or (task.sampling if task is not None else self.default_sampling)
         self.frame_stack = int(frame_stack)
         self.frames = fd.frames
         self._frames_np = fd.frames.numpy() if isinstance(fd.frames, torch.Tensor) else np.asarray(fd.frames)
         data = fd.transitions
-        kept = keep_episodes(episode_column(data), ratio, seed)
+        kept = self._keep(data)
         idx = kept.index
         self.kept_episode_ids = kept.ids
         self.source_num_episodes, self.source_num_transitions = kept.source_num_episodes, kept.source_num_transitions

@@ -232,14 +232,17 @@ def _not_found(name: str, searched: list[str], task: Task | None, extra: str = "
     )
 
 
-def resolve_dataset(name: str | os.PathLike, allow_download: bool = True) -> ResolvedDataset:
-    """Resolve a dataset name, Minari id or path (see the module docstring).
+def resolve_dataset(name: str | os.PathLike | ResolvedDataset, allow_download: bool = True) -> ResolvedDataset:
+    """Resolve a dataset name, Minari id or path (see the module docstring); a
+    :class:`ResolvedDataset` is returned as it is (so every buffer accepts one).
 
     Raises:
         DatasetNotFoundError: nothing matched; the message lists every path and id tried.
         UnknownDatasetError: (also a ``ValueError``) a name that is not a known dataset, a
             Minari id or an existing path.
     """
+    if isinstance(name, ResolvedDataset):
+        return name
     p = Path(name)
     if p.exists():
         if not is_minari_dir(p):

@@ -129,6 +129,13 @@ class Task:
         return self.suite == "atari"
 
     @property
+    def sampling(self) -> str:
+        """The data-sampling scheme of this task's reference code (``torchrl_lamo.datasets.SAMPLING_SCHEMES``):
+        ``"lamo-atari"`` for Atari (LaMo's Atari buffer), ``"lamo-mujoco"`` otherwise (LaMo's D4RL
+        code, the Decision Transformer's gym sampler; Kitchen and Reacher2d run that code too)."""
+        return "lamo-atari" if self.is_atari else "lamo-mujoco"
+
+    @property
     def minari_atari_id(self) -> str | None:
         """Minari's own dataset of this Atari game (``atari/breakout/expert-v0``: an expert PPO agent,
         raw RGB frames). Not a "medium" dataset, so ``<game>-medium`` never resolves to it; pass the

@@ -170,7 +170,7 @@ def _check_same_content(pinned: dict, rb, fingerprint: str, dataset: str, run_pa
     if was and was != fingerprint:
         raise DataChangedError(
             f"--resume {run_path}: the data of {rb.dataset_id} changed since the run started (fingerprint "
-            f"{was[:12]} then, {fingerprint[:12]} now: other data under the same id, or another ratio/seed); "
+            f"{was[:12]} then, {fingerprint[:12]} now: other data under the same id, another ratio/seed, or another sampling scheme); "
             "resuming would mix two datasets: restore the run's dataset, or start a new run with --out.")
 
 
