@@ -35,16 +35,17 @@ from tensordict import TensorDict
 
 from .._utils.io import atomic_write_json
 from .._utils.paths import cache_root
-from ..envs.tasks import Task
+from ..envs.tasks import TASKS, Task, get_task
 from ._staging import move_into_place, remove_stale_staging, staging_dir
 from .buffer import LaMoReplayBuffer, check_sampling
+from .dqn_replay import build_dqn_replay, find_dqn_replay
 from .episodes import returns_to_go
 from .errors import DatasetCorruptError, InvalidDataError, read_json, reason
 from .loader import _fingerprint, _regenerate_hint, open_minari
 from .resolve import ResolvedDataset, resolve_dataset
 
-__all__ = ["FrameDataset", "load_frame_dataset", "FrameReplayBuffer", "to_grey84", "is_frame_dataset",
-           "make_replay_buffer"]
+__all__ = ["FrameDataset", "load_frame_dataset", "load_dqn_replay", "FrameReplayBuffer", "to_grey84",
+           "is_frame_dataset", "make_replay_buffer"]
 
 _VERSION = 1
 FRAME_SHAPE = (84, 84)
@@ -73,12 +74,12 @@ def is_frame_dataset(resolved: ResolvedDataset) -> bool:
 class FrameDataset:
     """``frames`` (uint8 [F, 84, 84], memory-mapped), ``transitions`` (TensorDict [N]) and
     ``num_actions`` of a frame dataset; ``source`` says where it came from (``info()["source"]``),
-    ``task`` its task when known."""
+    ``task`` its task when known, ``meta`` what a DQN-replay load read and dropped (else ``None``)."""
 
     def __init__(self, frames: torch.Tensor, transitions: TensorDict, num_actions: int, dataset_id: str,
-                 source: str = "frames", task: Task | None = None):
+                 source: str = "frames", task: Task | None = None, meta: dict | None = None):
         self.frames, self.transitions, self.num_actions, self.dataset_id = frames, transitions, num_actions, dataset_id
-        self.source, self.task = source, task
+        self.source, self.task, self.meta = source, task, meta
 
 
 def _build(ds, resolved: ResolvedDataset, folder: Path) -> dict:
@@ -115,14 +116,21 @@ def _build(ds, resolved: ResolvedDataset, folder: Path) -> dict:
     frames.flush()
     del frames
     c = {k: np.concatenate(v) for k, v in cols.items()}
-    reward = c["reward"]
-    if not np.isfinite(reward).all() or np.abs(reward).max() > 1e6:
-        row = int(np.nonzero(~np.isfinite(reward) | (np.abs(reward) > 1e6))[0][0])
-        raise InvalidDataError(f"dataset {resolved.dataset_id}: episode {int(c['episode'][row])}, step "
-                               f"{int(c['step'][row])} has an invalid reward {reward[row]}; the data is damaged; {fix}")
     n_act = int(getattr(ds.action_space, "n", int(c["action"].max()) + 1))
     if c["action"].min() < 0 or c["action"].max() >= n_act:
         raise InvalidDataError(f"dataset {resolved.dataset_id}: actions outside 0..{n_act - 1}; {fix}")
+    _write_transitions(c, folder, resolved.dataset_id, fix)
+    return {"frames": n_frames, "transitions": int(c["action"].size), "num_actions": n_act}
+
+
+def _write_transitions(c: dict, folder: Path, dataset_id: str, fix: str) -> None:
+    """The transitions TensorDict (module docstring) of the concatenated columns ``c``, memory-mapped
+    under ``folder/transitions``; rewards checked first."""
+    reward = c["reward"]
+    if not np.isfinite(reward).all() or np.abs(reward).max() > 1e6:
+        row = int(np.nonzero(~np.isfinite(reward) | (np.abs(reward) > 1e6))[0][0])
+        raise InvalidDataError(f"dataset {dataset_id}: episode {int(c['episode'][row])}, step "
+                               f"{int(c['step'][row])} has an invalid reward {reward[row]}; the data is damaged; {fix}")
     b = lambda x: torch.from_numpy(x).unsqueeze(-1)  # noqa: E731
     term, trunc = b(c["term"]), b(c["trunc"])
     td = TensorDict({
@@ -133,24 +141,18 @@ def _build(ds, resolved: ResolvedDataset, folder: Path) -> dict:
                  "truncated": trunc, "done": term | trunc},
     }, batch_size=[len(reward)])
     td.memmap(folder / "transitions")
-    return {"frames": n_frames, "transitions": int(td.shape[0]), "num_actions": n_act}
 
 
-def load_frame_dataset(name_or_path, allow_download: bool = True) -> FrameDataset:
-    """The frames and transitions of a frame dataset, from the cache (built on first use)."""
-    resolved = name_or_path if isinstance(name_or_path, ResolvedDataset) else resolve_dataset(
-        name_or_path, allow_download=allow_download)
-    key = _fingerprint(resolved, f"frames-v{_VERSION}")
-    target = cache_root() / "frames" / resolved.dataset_id.replace("/", "__") / key
+def _cached(target: Path, build, record: dict) -> dict:
+    """Build the cache folder ``target`` once (``build(staging) -> meta``, in a staging folder moved
+    into place, ``complete.json`` last) and read it back: ``(frames, transitions, meta)``."""
     if not (target / "complete.json").exists():
-        ds = open_minari(resolved)
         remove_stale_staging(target.parent)
         with staging_dir(target.parent, "cache") as tmp:
-            meta = _build(ds, resolved, tmp)
+            meta = build(tmp)
             files = {str(p.relative_to(tmp)): p.stat().st_size for p in sorted(tmp.rglob("*"))
                      if p.is_file() and p.name != ".owner"}
-            atomic_write_json(tmp / "complete.json", {"dataset_id": resolved.dataset_id, "path": str(resolved.path),
-                                                      **meta, "files": files})
+            atomic_write_json(tmp / "complete.json", {**record, **meta, "files": files})
             move_into_place(tmp, target, replace=True)
     fix = f"delete the cache folder {target} (it is rebuilt from the dataset on the next load)"
     meta = read_json(target / "complete.json", "frame cache file", fix)
@@ -167,7 +169,41 @@ def load_frame_dataset(name_or_path, allow_download: bool = True) -> FrameDatase
             raise ValueError("sizes differ from complete.json")
     except Exception as err:
         raise DatasetCorruptError(f"could not read the frame cache {target} ({reason(err)}); {fix}") from err
-    return FrameDataset(frames, transitions, int(meta["num_actions"]), resolved.dataset_id)
+    return frames, transitions, meta
+
+
+def load_frame_dataset(name_or_path, allow_download: bool = True) -> FrameDataset:
+    """The frames and transitions of a frame dataset, from the cache (built on first use)."""
+    resolved = resolve_dataset(name_or_path, allow_download=allow_download)
+    key = _fingerprint(resolved, f"frames-v{_VERSION}")
+    target = cache_root() / "frames" / resolved.dataset_id.replace("/", "__") / key
+    frames, transitions, meta = _cached(target, lambda tmp: _build(open_minari(resolved), resolved, tmp),
+                                        {"dataset_id": resolved.dataset_id, "path": str(resolved.path)})
+    return FrameDataset(frames, transitions, int(meta["num_actions"]), resolved.dataset_id, resolved.source,
+                        resolved.task)
+
+
+def load_dqn_replay(dataset_id: str, root, checkpoints=None, num_actions: int | None = None) -> FrameDataset:
+    """A frame dataset of DQN-replay files under ``root`` (``dataset_id`` ``"<Game>/<run>"``), read
+    with TorchRL's ``AtariDQNExperienceReplay(download=False)`` (never the network) and cached like
+    the Minari frame datasets (:mod:`~torchrl_lamo.datasets.dqn_replay`: the layouts, which episodes
+    are kept). ``checkpoints``: the checkpoint numbers to read (default all under ``root``);
+    ``num_actions``: the game's action count (default: the largest action in the data + 1)."""
+    source = find_dqn_replay(dataset_id, root, checkpoints)
+    game = dataset_id.split("/")[0].lower()
+    task = get_task(game) if game in TASKS else None
+    name = f"dqn-replay/{dataset_id}"
+    target = cache_root() / "frames" / name.replace("/", "__") / source.key(f"frames-v{_VERSION}-dqn{num_actions}")
+
+    def build(tmp: Path) -> dict:
+        cols, meta = build_dqn_replay(source, tmp, num_actions)
+        _write_transitions(cols, tmp, name, f"check the DQN-replay files under {source.folder}")
+        return {**meta, "frames": int(np.load(tmp / "frames.npy", mmap_mode="r").shape[0])}
+
+    frames, transitions, meta = _cached(target, build, {"dataset_id": name, "path": str(source.folder),
+                                                        "layout": source.layout})
+    kept = {k: meta[k] for k in ("layout", "checkpoints", "rows", "incomplete_rows", "padding_rows", "episodes")}
+    return FrameDataset(frames, transitions, int(meta["num_actions"]), name, "dqn-replay", task, kept)
 
 
 class FrameReplayBuffer(LaMoReplayBuffer):
@@ -201,7 +237,7 @@ class FrameReplayBuffer(LaMoReplayBuffer):
         if batch_size < 1 or frame_stack < 1:
             raise ValueError(f"batch_size and frame_stack must be >= 1, got {batch_size}, {frame_stack}")
         if isinstance(dataset, FrameDataset):
-            fd, self.source = dataset, dataset.source
+            fd, self.source, self.dqn_replay = dataset, dataset.source, dataset.meta
             task = task or dataset.task
         else:
             resolved = resolve_dataset(dataset, allow_download=allow_download)
@@ -238,6 +274,13 @@ class FrameReplayBuffer(LaMoReplayBuffer):
         self.obs_scale = torch.tensor(255.0)
         self._offsets = torch.arange(-(self.frame_stack - 1), 1)  # oldest first
 
+    @classmethod
+    def from_dqn_replay(cls, dataset_id: str, root, *, checkpoints=None, num_actions: int | None = None,
+                        **kwargs) -> "FrameReplayBuffer":
+        """The buffer of DQN-replay files under ``root`` (:func:`load_dqn_replay`); ``kwargs`` as the
+        constructor's (the task is the game's when it is one of this package's tasks)."""
+        return cls(load_dqn_replay(dataset_id, root, checkpoints=checkpoints, num_actions=num_actions), **kwargs)
+
     @property
     def timestep_table(self) -> int:
         """DT-Atari / LaMo's Atari code size the timestep table by the data: max timestep + 1."""
@@ -265,9 +308,14 @@ class FrameReplayBuffer(LaMoReplayBuffer):
         td = TensorDict(out, batch_size=mask.shape)
         return (td, info) if return_info else td
 
+    dqn_replay: dict | None = None  # what a DQN-replay load read and dropped
+
     def info(self) -> dict:
-        return {**super().info(), "frame_stack": self.frame_stack, "num_actions": self.act_dim,
-                "frames_stored": int(self.frames.shape[0])}
+        out = {**super().info(), "frame_stack": self.frame_stack, "num_actions": self.act_dim,
+               "frames_stored": int(self.frames.shape[0])}
+        if self.dqn_replay is not None:
+            out["dqn_replay"] = self.dqn_replay
+        return out
 
 
 def make_replay_buffer(dataset, **kwargs) -> LaMoReplayBuffer:
