@@ -146,18 +146,25 @@ def find_dqn_replay(dataset_id: str, root, checkpoints=None) -> DQNReplaySource:
 
 
 def _open_torchrl(source: DQNReplaySource, staging: Path):
-    """TorchRL's dataset over the source (converted into ``staging`` first for the .gz layout)."""
+    """TorchRL's dataset over the chosen checkpoints, the ``i``-th of them as TorchRL's split ``i``.
+
+    Its storage indexes its list of splits by the split's folder name, so the folders must be named
+    ``0 .. n-1``: the .gz layout is converted into ``staging`` under those names, TorchRL's converted
+    folders are linked there under them."""
     from torchrl.data.datasets import AtariDQNExperienceReplay
 
-    root = source.root
-    if source.layout == "files":
-        root = staging / "torchrl"
-        for c in source.checkpoints:
-            try:  # TorchRL's conversion of one checkpoint's .gz files (what its download runs)
-                AtariDQNExperienceReplay._preproc_run(root / source.dataset_id / str(c), source.gz_files, c)
-            except Exception as err:
-                raise DatasetCorruptError(f"could not convert DQN-replay checkpoint {c} of {source.folder} "
-                                          f"({reason(err)}); download its files again") from err
+    root = staging / "torchrl"
+    (root / source.dataset_id).mkdir(parents=True)
+    for i, c in enumerate(source.checkpoints):
+        dest = root / source.dataset_id / str(i)
+        if source.layout == "torchrl":
+            dest.symlink_to((source.folder / str(c)).resolve(), target_is_directory=True)
+            continue
+        try:  # TorchRL's conversion of one checkpoint's .gz files (what its download runs after gsutil)
+            AtariDQNExperienceReplay._preproc_run(dest, source.gz_files, c)
+        except Exception as err:
+            raise DatasetCorruptError(f"could not convert DQN-replay checkpoint {c} of {source.folder} "
+                                      f"({reason(err)}); download its files again") from err
     with warnings.catch_warnings():  # "This dataset is no longer available": its download only
         warnings.simplefilter("ignore", DeprecationWarning)
         try:
@@ -168,7 +175,7 @@ def _open_torchrl(source: DQNReplaySource, staging: Path):
 
 
 def _split_ranges(ds) -> dict[int, tuple[int, int]]:
-    """Each checkpoint's rows ``[a, b)`` in TorchRL's concatenation."""
+    """Each split's rows ``[a, b)`` in TorchRL's concatenation."""
     fps = getattr(ds.storage, "frames_per_split", None)
     if fps is None:
         raise RuntimeError("this torchrl's AtariDQNExperienceReplay storage has no frames_per_split; the DQN-replay "
@@ -176,13 +183,15 @@ def _split_ranges(ds) -> dict[int, tuple[int, int]]:
     return {int(fps[i, 0]): (int(fps[i - 1, 1]), int(fps[i, 1])) for i in range(1, fps.shape[0])}
 
 
-def _written_order(a: int, b: int, add_count: int) -> list[tuple[int, int]]:
-    """The row ranges of a checkpoint in the order they were written (a circular buffer of ``b - a`` rows)."""
+def written_order(a: int, b: int, add_count: int) -> np.ndarray:
+    """The rows of a checkpoint (rows ``a .. b-1`` of a circular buffer) in the order they were
+    written: from the write cursor ``add_count % (b - a)`` on when it wrapped; the rows never
+    written are left out."""
     cap = b - a
     if add_count <= cap:
-        return [(a, a + add_count)] if add_count > 0 else []
+        return np.arange(a, a + max(add_count, 0))
     cursor = add_count % cap
-    return [r for r in ((a + cursor, b), (a, a + cursor)) if r[1] > r[0]]
+    return np.concatenate([np.arange(a + cursor, b), np.arange(a, a + cursor)])
 
 
 def complete_episodes(terminal: np.ndarray, padding: np.ndarray) -> tuple[list[tuple[int, int]], int]:
@@ -211,29 +220,40 @@ def build_dqn_replay(source: DQNReplaySource, folder: Path, num_actions: int | N
     zeros: the files hold no frame after a terminal) and return ``(columns, meta)``: the transition
     columns of :mod:`~torchrl_lamo.datasets.frame_buffer`'s layout and what was kept and dropped."""
     ds = _open_torchrl(source, folder)
-    ranges = _split_ranges(ds)
+    try:
+        return _build(ds, source, folder, num_actions)
+    finally:
+        import shutil
+
+        shutil.rmtree(folder / "torchrl", ignore_errors=True)  # the converted copy: not part of the cache
+
+
+def _checkpoint_episodes(ds, a: int, b: int, meta: dict) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """``(rows, actions, rewards)`` of each complete episode of the checkpoint at rows ``[a, b)``;
+    ``meta``'s counts are updated."""
     keys = ("action", ("next", "reward"), ("next", "terminated"))
-    episodes, meta = [], {"checkpoints": list(source.checkpoints), "rows": 0, "incomplete_rows": 0, "padding_rows": 0}
-    for c in source.checkpoints:
-        a, b = ranges[c]
-        add_count = int(torch.as_tensor(ds[a]["metadata"].get("add_count", b - a)))
-        for lo, hi in _written_order(a, b, add_count):
-            rows = np.arange(lo, hi)
-            small = {k: [] for k in keys}
-            zero = []
-            for i in range(0, rows.size, _CHUNK):
-                part = _read(ds, rows[i:i + _CHUNK], keys + ("observation",))
-                for k in keys:
-                    small[k].append(part[k].reshape(-1))
-                zero.append(part["observation"].reshape(part["observation"].shape[0], -1).max(1) == 0)
-            col = {k: np.concatenate(v) for k, v in small.items()}
-            term = col[("next", "terminated")].astype(bool)
-            pad = np.concatenate(zero) & (col["action"] == 0) & (col[("next", "reward")] == 0) & ~term
-            eps, dropped = complete_episodes(term, pad)
-            meta["padding_rows"] += int(pad.sum())
-            meta["rows"] += int(rows.size)
-            meta["incomplete_rows"] += dropped - int(pad.sum())  # rows of episodes cut by the checkpoint
-            episodes += [(rows[s:e], col["action"][s:e], col[("next", "reward")][s:e]) for s, e in eps]
+    add_count = int(torch.as_tensor(ds[a]["metadata"].get("add_count", b - a)))
+    rows = written_order(a, b, add_count)
+    small, zero = {k: [] for k in keys}, []
+    for i in range(0, rows.size, _CHUNK):
+        part = _read(ds, rows[i:i + _CHUNK], keys + ("observation",))
+        for k in keys:
+            small[k].append(part[k].reshape(-1))
+        zero.append(part["observation"].reshape(part["observation"].shape[0], -1).max(1) == 0)
+    col = {k: np.concatenate(v) for k, v in small.items()}
+    action, reward, term = col["action"], col[("next", "reward")], col[("next", "terminated")].astype(bool)
+    pad = np.concatenate(zero) & (action == 0) & (reward == 0) & ~term
+    eps, dropped = complete_episodes(term, pad)
+    meta["rows"] += int(rows.size)
+    meta["padding_rows"] += int(pad.sum())
+    meta["incomplete_rows"] += dropped - int(pad.sum())
+    return [(rows[s:e], action[s:e], reward[s:e]) for s, e in eps]
+
+
+def _build(ds, source: DQNReplaySource, folder: Path, num_actions: int | None) -> tuple[dict, dict]:
+    ranges = _split_ranges(ds)
+    meta = {"checkpoints": list(source.checkpoints), "rows": 0, "incomplete_rows": 0, "padding_rows": 0}
+    episodes = [ep for i in range(len(source.checkpoints)) for ep in _checkpoint_episodes(ds, *ranges[i], meta)]
     if not episodes:
         raise DatasetCorruptError(
             f"{source.folder} (checkpoints {list(source.checkpoints)}) holds no complete episode: none begins with "
