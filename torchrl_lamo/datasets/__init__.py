@@ -11,9 +11,14 @@ Public names:
 * :class:`LaMoReplayBuffer`: the ratio-subsampled dataset with
   ``.sample() -> TensorDict[B, K]`` (``observation``, ``action``, ``return_to_go``,
   ``timestep``, ``mask``);
-* :class:`SegmentSampler`: the vectorised K-step segment sampler (a TorchRL ``Sampler``);
+* :class:`SegmentSampler`: the vectorised K-step segment sampler of the MuJoCo scheme (a TorchRL ``Sampler``);
+  :class:`FullWindowSampler`: full K-step windows, the Atari scheme;
 * :class:`FrameReplayBuffer`: the same for Atari frame datasets (single uint8 frames, memory-mapped,
   4-frame stacks built at sampling time); :func:`make_replay_buffer` picks the right buffer;
+  :func:`load_dqn_replay` / :meth:`FrameReplayBuffer.from_dqn_replay` read DQN-replay files through
+  TorchRL's ``AtariDQNExperienceReplay`` (local files only);
+* :data:`SAMPLING_SCHEMES`: the named ratio/segment sampling schemes (``lamo-mujoco``, ``lamo-atari``),
+  each task's in ``Task.sampling``;
 * :class:`TransitionSampler`: single transitions (``observation``, ``action``, ``next``) of the
   buffer's kept trajectories, for the value-based baselines;
 * :func:`load_minari_tensordict`: verified Minari -> memory-mapped TensorDict loader;
@@ -30,11 +35,11 @@ Command line: ``python -m torchrl_lamo.datasets {generate,train-policy,info} ...
 """
 import importlib
 
-from .buffer import LaMoReplayBuffer, SegmentSampler, subsample_episodes
+from .buffer import SAMPLING_SCHEMES, FullWindowSampler, LaMoReplayBuffer, SegmentSampler, subsample_episodes
 from .corpus import LanguageCorpus, smollm2_tokenizer
 from .errors import DatasetCorruptError, DatasetNotFoundError, InvalidDataError, UnknownDatasetError
 from .fingerprint import data_fingerprint
-from .frame_buffer import FrameReplayBuffer, load_frame_dataset, make_replay_buffer
+from .frame_buffer import FrameReplayBuffer, load_dqn_replay, load_frame_dataset, make_replay_buffer
 from .loader import load_minari_tensordict
 from .resolve import ResolvedDataset, generated_dataset_id, minari_root, resolve_dataset
 from .transitions import TransitionSampler
@@ -65,10 +70,12 @@ __all__ = [
     "DatasetCorruptError",
     "DatasetNotFoundError",
     "FrameReplayBuffer",
+    "FullWindowSampler",
     "InvalidDataError",
     "LaMoReplayBuffer",
     "LanguageCorpus",
     "ResolvedDataset",
+    "SAMPLING_SCHEMES",
     "SegmentSampler",
     "TransitionSampler",
     "UnknownDatasetError",
@@ -77,6 +84,7 @@ __all__ = [
     "evaluate_policy",
     "generate_dataset",
     "generated_dataset_id",
+    "load_dqn_replay",
     "load_frame_dataset",
     "load_minari_tensordict",
     "load_policy",
