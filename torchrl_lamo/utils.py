@@ -30,6 +30,7 @@ _EXPORTS = {
     "rank_seed": "_utils.distributed",
     # the seed plan
     "language_seed": "_utils.seeds",
+    "heldout_seed": "_utils.seeds",
     "eval_episode_seed": "_utils.seeds",
     "behaviour_seed": "_utils.seeds",
     # torch.compile of a policy

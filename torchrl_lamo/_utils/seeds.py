@@ -5,6 +5,7 @@
 |---|---|---|
 | training | ``seed`` | ratio subsampling, segment sampler, model init, dropout |
 | language | ``seed + 12345`` | the order of language-corpus blocks |
+| held-out | ``seed + 23456`` | which trajectories not kept at the ratio are held out, and their fixed segments |
 | eval episodes | ``1e6 * (seed + 1) + round * episodes + j`` | reset seed of evaluation episode ``j`` of round ``round`` |
 | behaviour: policy eval | ``10_000 + seed + i`` | the in-training evaluation of the SAC behaviour policy |
 | behaviour: fresh | ``20_000 + seed + i`` | the card's fresh-seed check (never used to decide) |
@@ -21,15 +22,22 @@ ran into the screening band once ``frames >= 10_000``).
 
 from __future__ import annotations
 
-__all__ = ["language_seed", "eval_episode_seed", "behaviour_seed", "BEHAVIOUR_STREAMS"]
+__all__ = ["language_seed", "heldout_seed", "eval_episode_seed", "behaviour_seed", "BEHAVIOUR_STREAMS"]
 
 LANGUAGE_OFFSET = 12_345
+HELDOUT_OFFSET = 23_456  # above the language band [12_345, 22_345) for seeds < 10_000
 BEHAVIOUR_STREAMS = {"policy_eval": 10_000, "fresh": 20_000, "final": 30_000, "screening": 50_000}
 _CONFIRM_BASE = 10**12
 
 
 def language_seed(seed: int) -> int:
     return int(seed) + LANGUAGE_OFFSET
+
+
+def heldout_seed(seed: int) -> int:
+    """Seed of the held-out trajectories' choice and of their fixed segments (its own stream:
+    holding out never changes the training batches of a seed)."""
+    return int(seed) + HELDOUT_OFFSET
 
 
 def eval_episode_seed(seed: int, round_index: int, episodes: int, j: int = 0) -> int:

@@ -31,8 +31,10 @@ from torchrl.data import ReplayBuffer, TensorStorage
 from torchrl.data.replay_buffers.samplers import Sampler
 
 from .._utils.io import atomic_torch_save
+from .._utils.seeds import heldout_seed
 from ..envs.tasks import Task
-from .episodes import episode_column, keep_episodes, returns_to_go, subsample_episodes
+from .episodes import episode_column, heldout_episode_ids, keep_episodes, returns_to_go, subsample_episodes
+from .holdout import HeldOutSet
 from .errors import DatasetCorruptError, safe_torch_load
 from .loader import check_values, load_minari_tensordict
 from .resolve import ResolvedDataset, resolve_dataset
@@ -140,6 +142,10 @@ class LaMoReplayBuffer:
         max_ep_len: timesteps are clamped to ``max_ep_len - 1`` (default: the task's).
         task: a :class:`~torchrl_lamo.envs.Task` when it cannot be inferred.
         allow_download: let name resolution try the Minari remote.
+        heldout_episodes: hold out this many of the trajectories *not* kept at ``ratio`` (seeded
+            by their own stream; all that are left when fewer, none at ratio 1; never taken from
+            the kept ones), for :meth:`heldout_batches` (:mod:`torchrl_lamo.datasets.holdout`).
+        heldout_segments: the number of fixed K-step segments drawn once from them.
 
     Attributes:
         obs_loc, obs_scale: float32 [obs_dim] mean and std (+1e-6) of the kept observations.
@@ -152,6 +158,7 @@ class LaMoReplayBuffer:
         the largest (clamped) timestep of the kept data.
         return_mean, return_std, normalized_score (percent, D4RL reference).
         replay_buffer: the underlying :class:`torchrl.data.ReplayBuffer`.
+        heldout: the :class:`~torchrl_lamo.datasets.holdout.HeldOutSet` (empty unless asked for).
         storage_data: the kept, preprocessed transitions (TensorDict [num_transitions]).
     """
 
@@ -166,6 +173,8 @@ class LaMoReplayBuffer:
         max_ep_len: int | None = None,
         task: Task | None = None,
         allow_download: bool = True,
+        heldout_episodes: int = 0,
+        heldout_segments: int = 256,
     ):
         if not isinstance(ratio, (int, float)) or isinstance(ratio, bool) or not (0.0 < float(ratio) <= 1.0):
             raise ValueError(f"ratio must be a number in (0, 1], got {ratio!r}")
@@ -188,32 +197,69 @@ class LaMoReplayBuffer:
         self.max_ep_len = int(max_ep_len)
         self.ratio, self.seed, self.context_len, self.batch_size = float(ratio), int(seed), int(context_len), int(batch_size)
 
-        kept = keep_episodes(episode_column(data), ratio, seed)
-        idx = kept.index
+        episode = episode_column(data)
+        kept = keep_episodes(episode, ratio, seed)
         self.kept_episode_ids = kept.ids
         self.source_num_episodes, self.source_num_transitions = kept.source_num_episodes, kept.source_num_transitions
-        obs = torch.as_tensor(data["observation"][idx], dtype=torch.float32)
-        act = torch.as_tensor(data["action"][idx], dtype=torch.float32)
-        rtg, self.episode_returns = returns_to_go(torch.as_tensor(data["next", "reward"][idx]), kept)
-        step = torch.as_tensor(data["step"][idx]).long()
-
+        obs = torch.as_tensor(data["observation"][kept.index], dtype=torch.float32)
         self.obs_loc = obs.double().mean(0).float()
         self.obs_scale = (obs.double().std(0, unbiased=False) + 1e-6).float()
-        self.storage_data = TensorDict(
-            {
-                "observation": (obs - self.obs_loc) / self.obs_scale,
-                "action": act,
-                "return_to_go": (rtg / self.return_scale).float().unsqueeze(-1),
-                "timestep": step.clamp(max=self.max_ep_len - 1),
-            },
-            batch_size=[idx.numel()],
-        )
+        self.storage_data, self.episode_returns = self._rows(data, kept, obs)
         self._sample_segments_of(kept)
         self.obs_dim = int(obs.shape[-1])
-        self.act_dim = int(act.shape[-1])
+        self.act_dim = int(self.storage_data["action"].shape[-1])
         self.obs_shape = (self.obs_dim,)
+        self._hold_out(data, episode, heldout_episodes, heldout_segments)
 
     num_actions: int | None = None  # continuous actions
+
+    def _rows(self, data, episodes, obs: torch.Tensor | None = None) -> tuple[TensorDict, torch.Tensor]:
+        """``(rows, episode_returns)``: the preprocessed rows of ``episodes`` (a
+        :class:`~torchrl_lamo.datasets.episodes.KeptEpisodes`) of the loader data, normalised with
+        this buffer's statistics; ``obs``: their raw observations when already read."""
+        idx = episodes.index
+        if obs is None:
+            obs = torch.as_tensor(data["observation"][idx], dtype=torch.float32)
+        rtg, episode_returns = returns_to_go(torch.as_tensor(data["next", "reward"][idx]), episodes)
+        rows = TensorDict({
+            "observation": (obs - self.obs_loc) / self.obs_scale,
+            "action": torch.as_tensor(data["action"][idx], dtype=torch.float32),
+            "return_to_go": (rtg / self.return_scale).float().unsqueeze(-1),
+            "timestep": torch.as_tensor(data["step"][idx]).long().clamp(max=self.max_ep_len - 1),
+        }, batch_size=[idx.numel()])
+        return rows, episode_returns
+
+    def _hold_out(self, data, episode: torch.Tensor, count: int, segments: int) -> None:
+        """:attr:`heldout`: ``count`` trajectories not kept, and their fixed segments
+        (:mod:`torchrl_lamo.datasets.holdout`). Uses its own generators only: the kept data and
+        the training sampler's stream are those of a buffer without it."""
+        if count < 0 or segments < 1:
+            raise ValueError(f"heldout_episodes must be >= 0 and heldout_segments >= 1, got {count}, {segments}")
+        seed = heldout_seed(self.seed)
+        ids = heldout_episode_ids(episode, self.kept_episode_ids, count, seed) if count else []
+        left = self.source_num_episodes - self.num_trajectories
+        note = (None if count == 0 or len(ids) == count else
+                f"ratio {self.ratio:g} keeps {self.num_trajectories} of {self.source_num_episodes} trajectories: "
+                + (f"only {left} left over, all held out" if ids else "none left over, nothing held out"))
+        if not ids:
+            self.heldout = HeldOutSet.empty(count, seed, self.context_len, note)
+            return
+        h = keep_episodes(episode, ids=ids)
+        rows, _ = self._rows(data, h)
+        sampler = SegmentSampler(h.starts, h.lengths, self.context_len, torch.Generator().manual_seed(seed))
+        index, info = sampler.sample(None, segments)
+        self.heldout = HeldOutSet(count, ids, seed, rows, index, info["mask"], note)
+
+    def heldout_batches(self, batch_size: int | None = None):
+        """The fixed held-out segments (:attr:`heldout`) in ``[b, K]`` TensorDicts of at most
+        ``batch_size`` segments (default: the buffer's), keys as :meth:`sample`'s; none when the
+        set is empty. Deterministic: the same batches at every call."""
+        h = self.heldout
+        if h.storage is None:
+            return
+        store, bs = SegmentStorage(h.storage), int(batch_size or self.batch_size)
+        for i in range(0, h.num_segments, bs):
+            yield self._segments(store.get(h.index[i:i + bs]), h.mask[i:i + bs].clone())
 
     def _sample_segments_of(self, kept) -> None:
         """The seeded segment sampler over the kept episodes of :attr:`storage_data`, in a ReplayBuffer."""
@@ -236,15 +282,18 @@ class LaMoReplayBuffer:
         (position among the kept trajectories) and ``start`` [B]).
         """
         data, info = self.replay_buffer.sample(batch_size or self.batch_size, return_info=True)
-        mask = info["mask"]
+        td = self._segments(data, info["mask"])
+        return (td, info) if return_info else td
+
+    def _segments(self, data: TensorDict, mask: torch.Tensor) -> TensorDict:
+        """The batch of gathered rows ``data`` [B, K] with ``mask``: padding zeroed (in place)."""
         out = {}
         pad = ~mask
         for key in SAMPLE_KEYS:
             v = data.get(key)
             out[key] = v.masked_fill_(pad.view(mask.shape + (1,) * (v.ndim - 2)), 0)
         out["mask"] = mask
-        td = TensorDict(out, batch_size=mask.shape)
-        return (td, info) if return_info else td
+        return TensorDict(out, batch_size=mask.shape)
 
     def __iter__(self):
         while True:
@@ -300,6 +349,7 @@ class LaMoReplayBuffer:
             "return_scale": self.return_scale,
             "context_len": self.context_len,
             "kept_episode_ids": self.kept_episode_ids,
+            "heldout": self.heldout.info(),
         }
 
     def __repr__(self) -> str:

@@ -19,7 +19,8 @@ from dataclasses import dataclass
 
 import torch
 
-__all__ = ["KeptEpisodes", "episode_column", "keep_episodes", "returns_to_go", "subsample_episodes"]
+__all__ = ["KeptEpisodes", "episode_column", "heldout_episode_ids", "keep_episodes", "returns_to_go",
+           "subsample_episodes"]
 
 
 def episode_column(data) -> torch.Tensor:
@@ -87,6 +88,23 @@ def keep_episodes(episode: torch.Tensor, ratio: float = 1.0, seed: int = 0,
     index = starts[episode_of] + (torch.arange(episode_of.numel()) - new_starts[episode_of])
     return KeptEpisodes(index, new_starts, lengths, episode_of, [int(i) for i in all_ids[keep]],
                         int(all_starts.numel()), int(n))
+
+
+def heldout_episode_ids(episode: torch.Tensor, kept_ids: list[int], count: int, seed: int) -> list[int]:
+    """Ids (in storage order) of ``count`` whole episodes of the id column ``episode`` drawn,
+    seeded by ``seed``, from those *not* in ``kept_ids``: all of them when fewer are left, none
+    when every episode is kept (ratio 1). Disjoint from the kept episodes by construction."""
+    if count < 0:
+        raise ValueError(f"count must be >= 0, got {count}")
+    change = torch.ones(episode.shape[0], dtype=torch.bool)
+    change[1:] = episode[1:] != episode[:-1]
+    kept = set(int(i) for i in kept_ids)
+    rest = [int(e) for e in episode[change].tolist() if int(e) not in kept]
+    if count >= len(rest):
+        return rest
+    g = torch.Generator().manual_seed(int(seed))
+    chosen = torch.randperm(len(rest), generator=g)[:count].sort().values
+    return [rest[i] for i in chosen.tolist()]
 
 
 def returns_to_go(reward: torch.Tensor, kept: KeptEpisodes) -> tuple[torch.Tensor, torch.Tensor]:

@@ -184,7 +184,8 @@ class FrameReplayBuffer(LaMoReplayBuffer):
 
     def __init__(self, dataset, ratio: float = 1.0, seed: int = 0, context_len: int = 30, batch_size: int = 128,
                  return_scale: float | None = None, max_ep_len: int | None = None, task: Task | None = None,
-                 allow_download: bool = True, frame_stack: int = 4):
+                 allow_download: bool = True, frame_stack: int = 4, heldout_episodes: int = 0,
+                 heldout_segments: int = 256):
         if not isinstance(ratio, (int, float)) or isinstance(ratio, bool) or not (0.0 < float(ratio) <= 1.0):
             raise ValueError(f"ratio must be a number in (0, 1], got {ratio!r}")
         if batch_size < 1 or frame_stack < 1:
@@ -204,18 +205,11 @@ class FrameReplayBuffer(LaMoReplayBuffer):
         self.frames = fd.frames
         self._frames_np = fd.frames.numpy() if isinstance(fd.frames, torch.Tensor) else np.asarray(fd.frames)
         data = fd.transitions
-        kept = keep_episodes(episode_column(data), ratio, seed)
-        idx = kept.index
+        episode = episode_column(data)
+        kept = keep_episodes(episode, ratio, seed)
         self.kept_episode_ids = kept.ids
         self.source_num_episodes, self.source_num_transitions = kept.source_num_episodes, kept.source_num_transitions
-        rtg, self.episode_returns = returns_to_go(torch.as_tensor(data["next", "reward"][idx]), kept)
-        self.storage_data = TensorDict({
-            "frame_index": torch.as_tensor(data["frame_index"][idx]).long(),
-            "first_frame": torch.as_tensor(data["first_frame"][idx]).long(),
-            "action": torch.as_tensor(data["action"][idx]).long(),
-            "return_to_go": (rtg / self.return_scale).float().unsqueeze(-1),
-            "timestep": torch.as_tensor(data["step"][idx]).long().clamp(max=self.max_ep_len - 1),
-        }, batch_size=[idx.numel()])
+        self.storage_data, self.episode_returns = self._rows(data, kept)
         self._sample_segments_of(kept)
         self.obs_shape = (self.frame_stack, *FRAME_SHAPE)
         self.obs_dim = int(np.prod(self.obs_shape))
@@ -224,6 +218,19 @@ class FrameReplayBuffer(LaMoReplayBuffer):
         self.obs_loc = torch.tensor(0.0)
         self.obs_scale = torch.tensor(255.0)
         self._offsets = torch.arange(-(self.frame_stack - 1), 1)  # oldest first
+        self._hold_out(data, episode, heldout_episodes, heldout_segments)  # rows index the same frames
+
+    def _rows(self, data, episodes, obs=None) -> tuple[TensorDict, torch.Tensor]:
+        """The rows of ``episodes`` of the transitions: frame indices (the frames stay memory-mapped)."""
+        idx = episodes.index
+        rtg, episode_returns = returns_to_go(torch.as_tensor(data["next", "reward"][idx]), episodes)
+        return TensorDict({
+            "frame_index": torch.as_tensor(data["frame_index"][idx]).long(),
+            "first_frame": torch.as_tensor(data["first_frame"][idx]).long(),
+            "action": torch.as_tensor(data["action"][idx]).long(),
+            "return_to_go": (rtg / self.return_scale).float().unsqueeze(-1),
+            "timestep": torch.as_tensor(data["step"][idx]).long().clamp(max=self.max_ep_len - 1),
+        }, batch_size=[idx.numel()]), episode_returns
 
     @property
     def timestep_table(self) -> int:
@@ -234,9 +241,8 @@ class FrameReplayBuffer(LaMoReplayBuffer):
         """Frame indices ``[..., S]`` of the stacks ending at ``frame_index`` (first frame repeated)."""
         return torch.maximum(frame_index.unsqueeze(-1) + self._offsets, first_frame.unsqueeze(-1))
 
-    def sample(self, batch_size: int | None = None, return_info: bool = False):
-        data, info = self.replay_buffer.sample(batch_size or self.batch_size, return_info=True)
-        mask = info["mask"]
+    def _segments(self, data: TensorDict, mask: torch.Tensor) -> TensorDict:
+        """Gathered rows [B, K] -> the batch: frames stacked, padding zeroed."""
         pad = ~mask
         fidx = self.stack_index(data.get("frame_index"), data.get("first_frame"))  # [B, K, S]
         # numpy's row gather from the memory map (a memcpy per frame) is ~3x faster than index_select here
@@ -249,8 +255,7 @@ class FrameReplayBuffer(LaMoReplayBuffer):
             v = data.get(key)
             out[key] = v.masked_fill_(pad.view(mask.shape + (1,) * (v.ndim - 2)), 0)
         out["mask"] = mask
-        td = TensorDict(out, batch_size=mask.shape)
-        return (td, info) if return_info else td
+        return TensorDict(out, batch_size=mask.shape)
 
     def info(self) -> dict:
         return {**super().info(), "frame_stack": self.frame_stack, "num_actions": self.act_dim,

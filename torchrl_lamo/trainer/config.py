@@ -86,6 +86,12 @@ class BaseConfig:
     eval_max_steps: int = field(default=1000, metadata={"help": "maximum episode length in evaluation"})
     eval_workers: int = field(default=0, metadata={
         "help": "step the evaluation envs in N worker processes (ParallelEnv; identical results); 0: in-process"})
+    heldout_episodes: int = field(default=10, metadata={
+        "help": "hold out N of the trajectories not kept at --ratio (seeded, disjoint from the training data; all "
+                "that are left when fewer, none at ratio 1) and report the action loss on them at each evaluation "
+                "(0: off)"})
+    heldout_segments: int = field(default=256, metadata={
+        "help": "fixed K-step segments drawn once from the held-out trajectories (the training sampler's scheme)"})
     # run
     fsdp: bool = field(default=False, metadata={
         "help": "under torchrun: shard the LM blocks and the actor's trainable modules with FSDP2 (fully_shard) "
@@ -144,6 +150,8 @@ class BaseConfig:
         _check(0.0 < self.ratio <= 1.0, "ratio", self.ratio, "must be in (0, 1], e.g. 0.01")
         _check(math.isfinite(self.lr) and self.lr > 0, "lr", self.lr, "must be > 0, e.g. 1e-4")
         _check(self.eval_workers >= 0, "eval_workers", self.eval_workers, "must be >= 0")
+        _check(self.heldout_episodes >= 0, "heldout_episodes", self.heldout_episodes, "must be >= 0 (0: off)")
+        _check(self.heldout_segments >= 1, "heldout_segments", self.heldout_segments, "must be >= 1")
         _check(self.weight_decay >= 0, "weight_decay", self.weight_decay, "must be >= 0")
         if hasattr(self, "adam_eps"):
             _check(self.adam_eps > 0, "adam_eps", self.adam_eps, "must be > 0, e.g. 1e-8")

@@ -43,13 +43,15 @@ class DataChangedError(UsageError):
 
 def load_offline_data(dataset: str, task: Task, *, ratio: float, seed: int, context_len: int, batch_size: int,
                       generate_transitions: int | None = None, data_seed: int = 0, progress: bool = True,
-                      pinned: dict | None = None, run_path=None):
+                      pinned: dict | None = None, run_path=None, heldout_episodes: int = 0,
+                      heldout_segments: int = 256):
     """Returns ``(buffer, info)``; ``info`` holds ``generated_this_run``, ``generation_time_s``,
     ``resolved`` (the name or id that was loaded), ``fingerprint``, ``env_check`` and, for a dataset
     that records no env id, ``note``.
 
     ``pinned`` (on ``--resume``: what :meth:`RunDir.pinned_data` read from the run folder ``run_path``)
-    makes a dataset that resolves to another id, or holds other data, a :class:`DataChangedError`."""
+    makes a dataset that resolves to another id, or holds other data, a :class:`DataChangedError`.
+    ``heldout_episodes`` / ``heldout_segments``: the buffer's held-out set (``buffer.heldout``)."""
     try:
         dtask = get_task(dataset)
     except ValueError:
@@ -68,7 +70,8 @@ def load_offline_data(dataset: str, task: Task, *, ratio: float, seed: int, cont
     # Atari: single frames stacked at sampling time (FrameReplayBuffer, torchrl_lamo/datasets/frame_buffer.py)
     buffer_cls = FrameReplayBuffer if task.is_atari else LaMoReplayBuffer
     rb = buffer_cls(name, ratio=ratio, seed=seed, context_len=context_len, batch_size=batch_size,
-                    allow_download=generate_transitions is None)
+                    allow_download=generate_transitions is None, heldout_episodes=heldout_episodes,
+                    heldout_segments=heldout_segments)
     if rb.task is not None and rb.task.name != task.name:
         raise DataMismatchError(f"--dataset {dataset} ({rb.dataset_id}) holds {rb.task.name} data but --env is "
                                 f"{task.name}; pass a {task.name} dataset or --env {rb.task.name}.")

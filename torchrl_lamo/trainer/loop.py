@@ -329,6 +329,11 @@ class OfflineTrainer:
         self.last_score = max(r["normalized_score"] for r in rows)
         for r in rows:
             self._log_scalars({f"target_{r['target_return']:g}": r["normalized_score"]}, st.step, prefix="eval/")
+        held = rows[0].get("heldout_action_loss") if rows else None  # the same in every row of a round
+        if held is not None:
+            self._log_scalars({"heldout_action_loss": held}, st.step, prefix="eval/")
+            if not math.isfinite(held):  # a diagnostic, not the score: flagged, and the run goes on
+                self._warn(f"heldout_action_loss at step {st.step} is {held} (results.json: null, and in \"warnings\").")
         self._bar.set_postfix(score=f"{self.last_score:.1f}")
         self._save()
         if self.dist.is_main:
@@ -507,6 +512,9 @@ class OfflineTrainer:
         hit = loss_explosion(st.train_log)
         if hit is not None:
             out.append(f"loss exploded at step {hit['step']} ({hit['ratio']:.3g} x the first logged steps' median)")
+        bad = sorted({e["step"] for e in st.evals if isinstance(e.get("heldout_action_loss"), float)
+                      and not math.isfinite(e["heldout_action_loss"])})
+        out += [f"heldout_action_loss at step {s} is not finite (written as null)" for s in bad]
         for row in st.extra_evals:
             out += [f"{k} at step {row['step']} is not finite (written as null)" for k, v in row.items()
                     if k != "step" and isinstance(v, float) and not math.isfinite(v)]

@@ -64,7 +64,8 @@ def paper_score(evals: list[dict], total_steps: int, window: float = 0.2) -> dic
 
 
 def plot_curve(results: dict, path: str | os.PathLike) -> None:
-    """Normalised score vs step per target (left) and the training losses (right)."""
+    """Normalised score vs step per target (left) and the training losses with the held-out
+    action loss of each evaluation (right)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -96,6 +97,10 @@ def plot_curve(results: dict, path: str | os.PathLike) -> None:
             vals = [r.get(key) for r in log]
             if any(v for v in vals):
                 ax2.plot(steps, vals, label=key)
+        held = sorted({(e["step"], e["heldout_action_loss"]) for e in evals
+                       if isinstance(e.get("heldout_action_loss"), (int, float))})
+        if held:  # the same action loss on trajectories never trained on (one value per evaluation)
+            ax2.plot([h[0] for h in held], [h[1] for h in held], marker="o", label="heldout_action_loss")
         ax2.set_yscale("log")
         ax2.legend(fontsize=8)
     ax2.set_xlabel("training step")

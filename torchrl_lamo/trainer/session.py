@@ -77,7 +77,8 @@ class OfflineSession:
         self.data, self.dataset_info = self.dist.node_first(lambda: load_offline_data(
             cfg.dataset, self.task, ratio=cfg.ratio, seed=cfg.seed, context_len=cfg.context_len,
             batch_size=self.batch_size, generate_transitions=cfg.generate_transitions, data_seed=cfg.data_seed,
-            progress=cfg.progress, pinned=pinned, run_path=cfg.out))
+            progress=cfg.progress, pinned=pinned, run_path=cfg.out, heldout_episodes=cfg.heldout_episodes,
+            heldout_segments=cfg.heldout_segments))
         # Nodes without a shared file system each hold their own copy: train only if all are the same.
         self.dist.check_same_data(self.dataset_info.get("fingerprint") or kept_data_fingerprint(self.data),
                                   f"--dataset {cfg.dataset}")
@@ -158,8 +159,13 @@ class OfflineSession:
 
     def trainer(self, policy: torch.nn.Module, optimizer, scheduler, *, params: dict[str, int],
                 evaluator: Evaluator | None = None, stateful: dict[str, Any] | None = None,
-                extra_header: dict | None = None, **kwargs) -> OfflineTrainer:
+                extra_header: dict | None = None, heldout_policy: torch.nn.Module | None = None,
+                **kwargs) -> OfflineTrainer:
         """The :class:`OfflineTrainer` of this run (its evaluator runs ``policy``).
+
+        Each evaluation row also carries ``heldout_action_loss`` and ``heldout_positions``
+        (:meth:`heldout_loss`) of ``heldout_policy`` (default ``policy``: any module writing
+        ``action_pred`` from a ``[B, K]`` batch).
 
         With ``--compile`` the trainer compiles ``policy`` in place (see
         :mod:`torchrl_lamo._utils.compile`), so the loss and the evaluator run the compiled
@@ -170,9 +176,15 @@ class OfflineSession:
                                "building the optimiser and the trainer.")
         evaluator = evaluator or self.evaluator()
         self._evaluator = evaluator
+        heldout_policy = policy if heldout_policy is None else heldout_policy
+
+        def evaluate(round_index: int) -> list[dict]:
+            rows = evaluator.evaluate(policy, round_index=round_index)
+            held = self.heldout_loss(heldout_policy)  # one value per round, in each target's row
+            return [{**r, **held} for r in rows]
+
         return OfflineTrainer(
-            run=self.run, model=policy, optimizer=optimizer, scheduler=scheduler,
-            evaluate=lambda round_index: evaluator.evaluate(policy, round_index=round_index),
+            run=self.run, model=policy, optimizer=optimizer, scheduler=scheduler, evaluate=evaluate,
             header=lambda: self.header(params, extra_header or {}), steps=cfg.steps, eval_every=cfg.eval_every,
             batch_size=cfg.batch_size, grad_clip=cfg.grad_clip, checkpoint_every=cfg.checkpoint_every,
             log_every=cfg.log_every, stop_after=cfg.stop_after, logger=self.logger, dist=self.dist,
@@ -181,6 +193,17 @@ class OfflineSession:
             stateful={"sampler": self.data, **(stateful or {})}, resume=bool(cfg.resume), progress=cfg.progress,
             name=self.name, **{"compile": cfg.compile, "compile_mode": cfg.compile_mode,
                                "compile_backend": cfg.compile_backend, **kwargs})
+
+    def heldout_loss(self, policy: torch.nn.Module) -> dict:
+        """``{"heldout_action_loss", "heldout_positions"}`` of ``policy`` on the data's fixed
+        held-out segments (:func:`torchrl_lamo.evaluation.heldout_action_loss`: MSE, or
+        cross-entropy for discrete actions; ``None`` and 0 when nothing is held out). Every rank
+        computes it on the whole set (an FSDP forward is a collective); rank 0 records it."""
+        from ..evaluation import heldout_action_loss
+
+        return heldout_action_loss(policy, self.data.heldout_batches(self.batch_size),
+                                   discrete=self.data.num_actions is not None, device=self.device,
+                                   autocast_dtype=self.autocast_dtype)
 
     def _fully_shard(self, module, actor):
         from ..modules.sharding import fully_shard_actor
