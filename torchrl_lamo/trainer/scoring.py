@@ -91,6 +91,7 @@ def plot_curve(results: dict, path: str | os.PathLike) -> None:
         ax1.legend(fontsize=8)
     ax1.grid(alpha=0.3)
     log = results.get("train_log", [])
+    held = []
     if log:
         steps = [r["step"] for r in log]
         for key in ("loss_action", "loss_language"):
@@ -105,7 +106,7 @@ def plot_curve(results: dict, path: str | os.PathLike) -> None:
         ax2.legend(fontsize=8)
     ax2.set_xlabel("training step")
     ax2.set_ylabel("loss")
-    ax2.set_title("training losses")
+    ax2.set_title("training losses, held-out action loss" if log and held else "training losses")
     ax2.grid(alpha=0.3)
     if extra:  # e.g. the held-out language CE: does the LM keep its language ability?
         ax3 = axes[2]
