@@ -237,3 +237,29 @@ def test_resumed_run_has_the_unbroken_runs_heldout_losses(data_root, tmp_path):
                       for e in r["evals"]]
     assert pick(resumed) == pick(full) and resumed["train_log"] == full["train_log"]
     assert resumed["dataset"]["heldout"] == full["dataset"]["heldout"]
+
+
+def test_non_finite_heldout_action_loss_is_flagged_not_hidden(tmp_path, capsys):
+    import json
+
+    from torchrl_lamo.trainer.loop import OfflineTrainer
+    from torchrl_lamo.trainer.run_dir import RunDir
+
+    model = nn.Linear(3, 1)
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
+    row = {"target_return": 3600.0, "mean_return": 1.0, "std_return": 0.0, "normalized_score": 1.0,
+           "normalized_std": 0.0, "mean_length": 1.0, "episodes": [], "heldout_action_loss": float("nan"),
+           "heldout_positions": 7}
+    run = RunDir(tmp_path / "run")
+    trainer = OfflineTrainer(run=run, model=model, optimizer=opt,
+                             scheduler=torch.optim.lr_scheduler.LambdaLR(opt, lambda s: 1.0),
+                             evaluate=lambda i: [dict(row)], header=lambda: {"config": {"name": "t"}}, steps=2,
+                             eval_every=2, batch_size=4, log_every=1, progress=False, name="t")
+    for _ in trainer.steps():
+        trainer.update({"loss_action": model(torch.ones(4, 3)).pow(2).mean()})
+    assert trainer.finish()["finished"]
+    saved = json.loads((run.path / "results.json").read_text())
+    assert saved["evals"][0]["heldout_action_loss"] is None and saved["evals"][0]["heldout_positions"] == 7
+    assert "evals[0].heldout_action_loss" in saved["non_finite"]
+    assert any("heldout_action_loss at step 2" in w for w in saved["warnings"])
+    assert "warning: [t] heldout_action_loss at step 2 is nan" in capsys.readouterr().err
