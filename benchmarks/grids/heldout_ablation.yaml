@@ -11,8 +11,10 @@
 #
 # Cost (2-core AMD EPYC, two cells at once, one thread each): cpu_comparison's records give a median
 # script wall time per cell of ~1,180 s (Hopper) / ~890 s (Walker2d) for lamo, ~1,070 / ~1,010 s for
-# lamo-no-pretrain, ~230 / ~190 s for dt-paper; lamo-full and the held-out loss's cost per evaluation are
-# measured in /tmp/notes/heldout-result.md. 48 cells.
+# lamo-no-pretrain, ~230 / ~190 s for dt-paper. lamo-full's step is 1.39x lamo's and one held-out
+# evaluation costs 1.5-3.1% of the 250 steps before it (python benchmarks/heldout_cost.py, one thread,
+# same machine at load ~8: benchmarks/results/heldout_cost_cpu.json), so lamo-full is ~1,400 / ~1,150 s
+# a cell (estimated, not yet run). 48 cells, ~12 h of summed script time, ~6 h with two at once.
 #   python -m torchrl_lamo.sweep benchmarks/grids/heldout_ablation.yaml --max-concurrent 2 --time-budget 3000
 name: heldout_ablation
 out: runs/sweeps/heldout_ablation
