@@ -39,7 +39,7 @@ from ..envs.tasks import TASKS, Task, get_task
 from ._staging import move_into_place, remove_stale_staging, staging_dir
 from .buffer import LaMoReplayBuffer, check_sampling
 from .dqn_replay import build_dqn_replay, find_dqn_replay
-from .episodes import returns_to_go
+from .episodes import episode_column, returns_to_go
 from .errors import DatasetCorruptError, InvalidDataError, read_json, reason
 from .loader import _fingerprint, _regenerate_hint, open_minari
 from .resolve import ResolvedDataset, resolve_dataset
@@ -230,7 +230,8 @@ class FrameReplayBuffer(LaMoReplayBuffer):
 
     def __init__(self, dataset, ratio: float = 1.0, seed: int = 0, context_len: int = 30, batch_size: int = 128,
                  return_scale: float | None = None, max_ep_len: int | None = None, task: Task | None = None,
-                 allow_download: bool = True, frame_stack: int = 4, sampling: str | None = None):
+                 allow_download: bool = True, frame_stack: int = 4, sampling: str | None = None,
+                 heldout_episodes: int = 0, heldout_segments: int = 256):
         if not isinstance(ratio, (int, float)) or isinstance(ratio, bool) or not (0.0 < float(ratio) <= 1.0):
             raise ValueError(f"ratio must be a number in (0, 1], got {ratio!r}")
         check_sampling(sampling)
@@ -253,18 +254,11 @@ class FrameReplayBuffer(LaMoReplayBuffer):
         self.frames = fd.frames
         self._frames_np = fd.frames.numpy() if isinstance(fd.frames, torch.Tensor) else np.asarray(fd.frames)
         data = fd.transitions
-        kept = self._keep(data)
-        idx = kept.index
+        episode = episode_column(data)
+        kept = self._keep(episode)
         self.kept_episode_ids = kept.ids
         self.source_num_episodes, self.source_num_transitions = kept.source_num_episodes, kept.source_num_transitions
-        rtg, self.episode_returns = returns_to_go(torch.as_tensor(data["next", "reward"][idx]), kept)
-        self.storage_data = TensorDict({
-            "frame_index": torch.as_tensor(data["frame_index"][idx]).long(),
-            "first_frame": torch.as_tensor(data["first_frame"][idx]).long(),
-            "action": torch.as_tensor(data["action"][idx]).long(),
-            "return_to_go": (rtg / self.return_scale).float().unsqueeze(-1),
-            "timestep": torch.as_tensor(data["step"][idx]).long().clamp(max=self.max_ep_len - 1),
-        }, batch_size=[idx.numel()])
+        self.storage_data, self.episode_returns = self._rows(data, kept)
         self._sample_segments_of(kept)
         self.obs_shape = (self.frame_stack, *FRAME_SHAPE)
         self.obs_dim = int(np.prod(self.obs_shape))
@@ -273,6 +267,19 @@ class FrameReplayBuffer(LaMoReplayBuffer):
         self.obs_loc = torch.tensor(0.0)
         self.obs_scale = torch.tensor(255.0)
         self._offsets = torch.arange(-(self.frame_stack - 1), 1)  # oldest first
+        self._hold_out(data, episode, heldout_episodes, heldout_segments)  # rows index the same frames
+
+    def _rows(self, data, episodes, obs=None) -> tuple[TensorDict, torch.Tensor]:
+        """The rows of ``episodes`` of the transitions: frame indices (the frames stay memory-mapped)."""
+        idx = episodes.index
+        rtg, episode_returns = returns_to_go(torch.as_tensor(data["next", "reward"][idx]), episodes)
+        return TensorDict({
+            "frame_index": torch.as_tensor(data["frame_index"][idx]).long(),
+            "first_frame": torch.as_tensor(data["first_frame"][idx]).long(),
+            "action": torch.as_tensor(data["action"][idx]).long(),
+            "return_to_go": (rtg / self.return_scale).float().unsqueeze(-1),
+            "timestep": torch.as_tensor(data["step"][idx]).long().clamp(max=self.max_ep_len - 1),
+        }, batch_size=[idx.numel()]), episode_returns
 
     @classmethod
     def from_dqn_replay(cls, dataset_id: str, root, *, checkpoints=None, num_actions: int | None = None,
@@ -290,9 +297,8 @@ class FrameReplayBuffer(LaMoReplayBuffer):
         """Frame indices ``[..., S]`` of the stacks ending at ``frame_index`` (first frame repeated)."""
         return torch.maximum(frame_index.unsqueeze(-1) + self._offsets, first_frame.unsqueeze(-1))
 
-    def sample(self, batch_size: int | None = None, return_info: bool = False):
-        data, info = self.replay_buffer.sample(batch_size or self.batch_size, return_info=True)
-        mask = info["mask"]
+    def _segments(self, data: TensorDict, mask: torch.Tensor) -> TensorDict:
+        """Gathered rows [B, K] -> the batch: frames stacked, padding zeroed."""
         pad = ~mask
         fidx = self.stack_index(data.get("frame_index"), data.get("first_frame"))  # [B, K, S]
         # numpy's row gather from the memory map (a memcpy per frame) is ~3x faster than index_select here
@@ -305,8 +311,7 @@ class FrameReplayBuffer(LaMoReplayBuffer):
             v = data.get(key)
             out[key] = v.masked_fill_(pad.view(mask.shape + (1,) * (v.ndim - 2)), 0)
         out["mask"] = mask
-        td = TensorDict(out, batch_size=mask.shape)
-        return (td, info) if return_info else td
+        return TensorDict(out, batch_size=mask.shape)
 
     dqn_replay: dict | None = None  # what a DQN-replay load read and dropped
 
