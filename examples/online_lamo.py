@@ -12,10 +12,18 @@ returns they achieved, oldest evicted) and ``--updates-per-rollout`` updates of 
 Evaluation is the offline scripts' (deterministic action, the same episodes' seeds rule) at the
 end of the offline phase and every ``--online-eval-every`` online env steps. docs/online.md.
 
+Baselines on the same data, budget and loop (``results.json``'s ``policy`` names what ran):
+``--ablation no-pretrain`` is LaMo w/o pre-training (the same LM architecture and LoRA
+settings, random init, as ``offline_lamo.py --ablation no-pretrain``); ``--policy torchrl-odt``
+is TorchRL's own ``OnlineDTActor`` in its ``ProbabilisticActor(TanhNormal)`` (TorchRL's
+``online_dt.py``), pre-trained here with the same loss (``--offline-steps``), then fine-tuned.
+
     python examples/online_lamo.py --preset smoke --generate-transitions 5000 --out runs/odt-smoke
     python examples/online_lamo.py --preset cpu --init-from runs/lamo-hopper-r1-s0
     python examples/online_lamo.py --preset paper --env hopper --seed 0
     python examples/online_lamo.py --resume runs/online-lamo-hopper-r1-s0      # continue a stopped run
+    python examples/online_lamo.py --preset cpu --ablation no-pretrain         # LaMo w/o pre-training
+    python examples/online_lamo.py --preset cpu --policy torchrl-odt           # TorchRL's online DT
 """
 
 from __future__ import annotations
@@ -37,6 +45,11 @@ from torchrl_lamo.trainer.config import BaseConfig, UsageError, cli, parse_confi
 
 @dataclass
 class Config(BaseConfig):
+    policy: Literal["lamo", "torchrl-odt"] = field(default="lamo", metadata={
+        "help": "lamo: the LaMo actor of the model flags below (with --ablation no-pretrain: w/o pre-training); "
+                "torchrl-odt: TorchRL's OnlineDTActor (the --odt-* flags), TorchRL's online_dt.py baseline"})
+    ablation: str | None = field(default=None, metadata={
+        "help": "no-pretrain: LaMo w/o pre-training (random init, same architecture and LoRA), as offline_lamo.py's"})
     # where the offline policy comes from
     init_from: str | None = field(default=None, metadata={
         "help": "an offline LaMo run folder (examples/offline_lamo.py --out) to fine-tune; its model settings are "
@@ -58,6 +71,12 @@ class Config(BaseConfig):
     lora_dropout: float = field(default=0.1, metadata={"help": "LoRA dropout"})
     mlp_embedding: bool = field(default=True, metadata={"help": "residual-MLP embeddings and MLP head"})
     adam_eps: float = field(default=1e-6, metadata={"help": "AdamW eps"})
+    # --policy torchrl-odt: OnlineDTActor's GPT-2 (defaults: TorchRL's odt_config.yaml, ODT's paper)
+    odt_n_embd: int = field(default=512, metadata={"help": "torchrl-odt: GPT-2 width"})
+    odt_n_layer: int = field(default=4, metadata={"help": "torchrl-odt: GPT-2 blocks"})
+    odt_n_head: int = field(default=4, metadata={"help": "torchrl-odt: attention heads"})
+    odt_n_inner: int = field(default=2048, metadata={"help": "torchrl-odt: MLP width"})
+    odt_dropout: float = field(default=0.1, metadata={"help": "torchrl-odt: residual and attention dropout"})
     # ODT's online phase
     online_env_steps: int = field(default=200_000, metadata={"help": "online env steps to collect (all envs)"})
     num_envs: int = field(default=1, metadata={"help": "envs stepped together by the collector (a SerialEnv)"})
@@ -127,8 +146,34 @@ class Config(BaseConfig):
         if task.is_atari or task.is_kitchen:
             raise UsageError(f"--env {self.env}: online fine-tuning is for the continuous MuJoCo tasks (hopper, "
                              "walker2d, halfcheetah, ...).")
+        if self.policy == "torchrl-odt":
+            self._check_odt()
         if self.init_from:
             self._check_init_from()
+
+    def _check_odt(self) -> None:
+        """TorchRL's ODT is its own model: LaMo's run folders, ablations and language term do not apply."""
+        if self.init_from:
+            raise UsageError(f"--policy torchrl-odt --init-from {self.init_from}: a run folder holds a LaMo actor; "
+                             "TorchRL's ODT is pre-trained here (--offline-steps N, as its online_dt.py does).")
+        if self.ablation:
+            raise UsageError(f"--policy torchrl-odt --ablation {self.ablation}: the ablations are LaMo's "
+                             "(TorchRL's ODT is always a random-init GPT-2); drop --ablation.")
+        if self.lm_weight > 0:
+            raise UsageError(f"--policy torchrl-odt --lm-weight {self.lm_weight}: TorchRL's ODT has no language "
+                             "model; use --lm-weight 0.")
+        for name in ("odt_n_embd", "odt_n_layer", "odt_n_head", "odt_n_inner"):
+            if getattr(self, name) < 1:
+                raise UsageError(f"--{name.replace('_', '-')} {getattr(self, name)}: must be >= 1.")
+        if self.odt_n_embd % self.odt_n_head:
+            raise UsageError(f"--odt-n-embd {self.odt_n_embd} does not split into --odt-n-head {self.odt_n_head} "
+                             "heads; use a multiple of the head count.")
+        if not 0 <= self.odt_dropout < 1:
+            raise UsageError(f"--odt-dropout {self.odt_dropout}: must be in [0, 1).")
+        k = max(self.context_len, self.eval_context_len or 0)
+        if 3 * k > ODT_POSITIONS:
+            raise UsageError(f"--context-len {k}: 3 x K = {3 * k} tokens, but TorchRL's ODT has a learned table of "
+                             f"{ODT_POSITIONS} positions; use --context-len {ODT_POSITIONS // 3} or less.")
 
     def _check_init_from(self) -> None:
         """The run folder is an offline LaMo run on this data (its actor's inputs were normalised
@@ -164,6 +209,11 @@ class Config(BaseConfig):
             self.generate_transitions = run.get("generate_transitions")
 
 
+ODT_POSITIONS = 1024  # the GPT-2 n_positions of TorchRL's odt_config.yaml (learned, over the 3K tokens)
+
+# The paper's ablation that has an online counterpart (offline_lamo.py's ABLATIONS["no-pretrain"]).
+ABLATIONS = {"no-pretrain": dict(pretrained=False)}
+
 # Each preset's offline pre-training steps when no --init-from is given (with it: 0, the run
 # folder's training is the offline phase).
 OFFLINE_STEPS = {"paper": 10_000, "cpu": 200, "smoke": 4}
@@ -189,33 +239,36 @@ PRESETS = {
                   batch_size=8, warmup_steps=2, eval_every=4, online_env_steps=120, num_envs=2,
                   frames_per_rollout=40, updates_per_rollout=2, online_eval_every=80, online_max_episode_steps=15,
                   buffer_capacity=50, eval_episodes=2, targets="paper-ends", eval_max_steps=30, lm_weight=0.0,
-                  log_every=1),
+                  log_every=1, odt_n_embd=32, odt_n_layer=1, odt_n_head=1, odt_n_inner=64),
 }
 
 
 def main(argv=None) -> dict:
     cfg = parse_config(Config, PRESETS, argv, description=__doc__.split("\n")[0],
-                       default_preset=lambda: "paper" if cuda_present() else "cpu")
+                       default_preset=lambda: "paper" if cuda_present() else "cpu", ablations=ABLATIONS)
     import torch
     from torchrl.collectors import Collector
     from torchrl.envs.utils import ExplorationType
 
-    from torchrl_lamo import LaMoActor, LaMoInferenceWrapper, make_probabilistic_actor
+    from torchrl_lamo import LaMoInferenceWrapper
     from torchrl_lamo.trainer.loop import GeneratorState
     from torchrl_lamo.trainer.online import MaskedOnlineDTLoss, OnlineTrainer, TemperatureState, \
         TrajectoryReplayBuffer
     from torchrl_lamo.trainer.optim import make_optimizer, warmup_constant
     from torchrl_lamo.trainer.session import OfflineSession
 
-    s = OfflineSession(cfg, "online-lamo", "Online LaMo (ODT)", out_prefix="online-lamo")
+    name = policy_name(cfg)
+    algorithm, title = ("online-torchrl-odt", "TorchRL online DT") if name == "torchrl-odt" else \
+        ("online-lamo", "Online LaMo (ODT)" if name == "lamo" else "Online LaMo w/o pre-training (ODT)")
+    s = OfflineSession(cfg, algorithm, title, out_prefix=f"online-{name}")
     data, device, task = s.data, s.device, s.task
 
-    # ---- the stochastic actor: from the run folder, or fresh for the offline phase here
-    actor, init_info = _stochastic_actor(cfg, data, task)
-    actor = actor.to(device)
-    params = actor.parameter_counts()
-    s.print(f"params: total {params['total']:,}, trainable {params['trainable']:,}")
-    policy = make_probabilistic_actor(actor, low=-1.0, high=1.0)  # writes "action_pred"
+    # ---- the stochastic policy (a ProbabilisticActor writing "action_pred"): LaMo from the run
+    # folder or fresh, or TorchRL's OnlineDTActor; everything below is the same for all of them
+    model, policy, params, init_info = (_odt_policy(cfg, data) if cfg.policy == "torchrl-odt"
+                                        else _lamo_policy(cfg, data, task))
+    model, policy = model.to(device), policy.to(device)
+    s.print(f"policy {name}: params total {params['total']:,}, trainable {params['trainable']:,}")
     loss = MaskedOnlineDTLoss(policy, alpha_init=cfg.alpha_init, target_entropy=-float(data.act_dim))
     alpha_opt = torch.optim.Adam([loss.log_alpha], lr=cfg.alpha_lr, betas=(0.9, 0.999))
     corpus, lang_gen = _language_corpus(cfg), torch.Generator().manual_seed(cfg.seed + 7)
@@ -231,7 +284,8 @@ def main(argv=None) -> dict:
     targets = s.targets
     online_target = cfg.online_target if cfg.online_target is not None else 2.0 * max(targets)
     explorer = LaMoInferenceWrapper(policy, context_len=cfg.context_len, target_return=online_target,
-                                    return_scale=data.return_scale, action_low=-1.0, action_high=1.0)
+                                    return_scale=data.return_scale, action_low=-1.0, action_high=1.0,
+                                    obs_dim=data.obs_dim, act_dim=data.act_dim)
     env = _online_env(task.env_id, cfg.num_envs, explorer, data, cfg.online_max_episode_steps or task.max_ep_len)
     collector = Collector(env, explorer, frames_per_batch=cfg.frames_per_rollout, total_frames=-1,
                           reset_at_each_iter=True, exploration_type=ExplorationType.RANDOM,
@@ -239,7 +293,7 @@ def main(argv=None) -> dict:
     rollouts_total = cfg.online_env_steps // cfg.frames_per_rollout
     online = _OnlineState()
 
-    optimizer = make_optimizer(actor.parameters(), cfg.lr, cfg.weight_decay, cfg.adam_eps)
+    optimizer = make_optimizer(model.parameters(), cfg.lr, cfg.weight_decay, cfg.adam_eps)
     scheduler = warmup_constant(optimizer, cfg.warmup_steps)
     off = cfg.offline_steps
     U = cfg.updates_per_rollout
@@ -258,17 +312,18 @@ def main(argv=None) -> dict:
         phases = _phases(trainer, off, env_steps_at, online, buffer, cfg, online_target, rollouts_total)
         if init_info is not None:  # the offline phase is the run folder's training
             phases["offline"].update(steps=init_info["run_steps"], run_score=init_info["run_score"])
-        return s.header(params, {"init_from": init_info, **phases})
+        return s.header(params, {"policy": name, "init_from": init_info, **phases})
 
     trainer = OnlineTrainer(
         offline_steps=off, online_eval_steps=cfg.online_eval_every // cfg.frames_per_rollout * U,
-        run=s.run, model=actor, optimizer=optimizer, scheduler=scheduler, evaluate=evaluate, header=header,
+        run=s.run, model=model, optimizer=optimizer, scheduler=scheduler, evaluate=evaluate, header=header,
         steps=cfg.steps, eval_every=cfg.eval_every, batch_size=cfg.batch_size, grad_clip=cfg.grad_clip,
         checkpoint_every=cfg.checkpoint_every or cfg.eval_every, log_every=cfg.log_every, stop_after=cfg.stop_after,
         logger=s.logger, dist=s.dist, run_path=s.run_path, autocast_dtype=s.autocast_dtype, device=device,
         stateful={"sampler": data, "buffer": buffer, "temperature": TemperatureState(loss.log_alpha, alpha_opt),
                   "online": online, "language_rng": GeneratorState(lang_gen)},
-        trainable_state=actor.trainable_state_dict, load_trainable_state=actor.load_trainable_state_dict,
+        trainable_state=getattr(model, "trainable_state_dict", None),
+        load_trainable_state=getattr(model, "load_trainable_state_dict", None),
         resume=bool(cfg.resume), progress=cfg.progress, name=s.name)
 
     try:
@@ -278,7 +333,7 @@ def main(argv=None) -> dict:
                 if (step - off) % U == 0:
                     if online.rollouts != r:
                         raise RuntimeError(f"rollout {r} expected at step {step}, the state has {online.rollouts}.")
-                    _collect(collector, env, actor, buffer, online, cfg, r)
+                    _collect(collector, env, model, buffer, online, cfg, r)
                 batch = buffer.sample().to(device)
             else:  # offline phase: ODT's pre-training on the offline segments
                 batch = data.sample().to(device)
@@ -287,7 +342,7 @@ def main(argv=None) -> dict:
                 terms = {"loss_log_likelihood": out["loss_log_likelihood"], "loss_entropy": out["loss_entropy"]}
                 if corpus is not None and cfg.lm_weight > 0:
                     ids = corpus.sample(cfg.lm_batch_size, lang_gen).to(device)
-                    terms["loss_language"] = cfg.lm_weight * actor.backbone.language_loss(ids)
+                    terms["loss_language"] = cfg.lm_weight * model.backbone.language_loss(ids)
             # The temperature's own step (ODT: Adam, outside the policy's gradient clipping).
             alpha_opt.zero_grad(set_to_none=True)
             out["loss_alpha"].backward()
@@ -374,6 +429,56 @@ def _sub_env(env_id: str):
     from torchrl_lamo.envs.atari import make_gym_env
 
     return TransformedEnv(GymWrapper(make_gym_env(env_id)), DoubleToFloat())
+
+
+def policy_name(cfg: Config) -> str:
+    """What runs, for the record: ``torchrl-odt``, ``lamo`` (the LM's pre-trained weights loaded) or
+    ``lamo-no-pretrain`` (a random-init LM); with ``--init-from``, the run folder's actor decides."""
+    if cfg.policy == "torchrl-odt":
+        return "torchrl-odt"
+    pretrained = cfg.pretrained
+    if cfg.init_from:
+        try:
+            pretrained = json.loads((Path(cfg.init_from) / "results.json").read_text())["config"]["pretrained"]
+        except (OSError, ValueError, KeyError, TypeError) as err:
+            raise UsageError(f"--init-from {cfg.init_from}: its results.json does not say whether the LM was "
+                             f"pre-trained ({err!r}).") from None
+    return "lamo" if pretrained else "lamo-no-pretrain"
+
+
+def _odt_policy(cfg: Config, data):
+    """TorchRL's online DT as its ``online_dt.py`` builds it (``make_odt_model``): ``OnlineDTActor``
+    (a GPT-2 of its own, random init, learned positions, no timestep embedding or attention mask)
+    in a ``TensorDictModule`` writing ``loc``/``scale``, in a ``ProbabilisticActor`` with a
+    ``TanhNormal`` (``tanh_loc=False``, ``upscale=5``) on [-1, 1]. Its weights are drawn from
+    ``--seed`` (apart from the global stream, as LaMo's from ``LaMoConfig.seed``)."""
+    import torch
+    from tensordict.nn import TensorDictModule
+    from torchrl.modules import OnlineDTActor, ProbabilisticActor, TanhNormal
+
+    transformer = dict(n_embd=cfg.odt_n_embd, n_layer=cfg.odt_n_layer, n_head=cfg.odt_n_head,
+                       n_inner=cfg.odt_n_inner, activation="relu", n_positions=ODT_POSITIONS,
+                       resid_pdrop=cfg.odt_dropout, attn_pdrop=cfg.odt_dropout)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(cfg.seed)
+        net = OnlineDTActor(state_dim=data.obs_dim, action_dim=data.act_dim, transformer_config=transformer)
+    module = TensorDictModule(net, in_keys=["observation", "action", "return_to_go"], out_keys=["loc", "scale"])
+    policy = ProbabilisticActor(module, in_keys=["loc", "scale"], out_keys=["action_pred"],
+                                distribution_class=TanhNormal,
+                                distribution_kwargs={"low": -1.0, "high": 1.0, "tanh_loc": False, "upscale": 5.0},
+                                cache_dist=False, return_log_prob=False)
+    n = sum(p.numel() for p in net.parameters())
+    n_gpt = sum(p.numel() for p in net.transformer.transformer.parameters())
+    params = {"total": n, "trainable": n, "backbone_trainable": n_gpt, "backbone_total": n_gpt}
+    return policy, policy, params, None
+
+
+def _lamo_policy(cfg: Config, data, task):
+    """The stochastic LaMo actor (:func:`_stochastic_actor`) in its ``ProbabilisticActor``."""
+    from torchrl_lamo import make_probabilistic_actor
+
+    actor, init_info = _stochastic_actor(cfg, data, task)
+    return actor, make_probabilistic_actor(actor, low=-1.0, high=1.0), actor.parameter_counts(), init_info
 
 
 def _stochastic_actor(cfg: Config, data, task):
