@@ -48,6 +48,7 @@ import numpy as np
 import torch
 from torchrl.envs import DoubleToFloat, DTypeCastTransform, GymWrapper, ParallelEnv, SerialEnv, TransformedEnv
 
+from ..modules.backbones.lora import merged_lora
 from ..modules.inference import LaMoInferenceWrapper
 from ..envs.atari import is_atari_env_id, make_gym_env
 from ..envs.tasks import Task, get_task, parse_targets  # noqa: F401 - re-exported (torchrl_lamo.evaluation)
@@ -162,6 +163,11 @@ class Evaluator:
             its first call (:func:`torchrl_lamo._utils.compile.compile_policy`: a ``LaMoActor``'s
             ``predict`` as one graph, else ``module.compile()``; idempotent, state-dict keys
             unchanged). The first round then includes the compile of the no-grad graph.
+        merge_lora: run each round with the actor's LoRA adapters merged into copies of its frozen
+            weights (:func:`torchrl_lamo.modules.backbones.lora.merged_lora`; the training weights
+            are put back bit for bit after). The same actions up to float rounding; done only in
+            fp32 without autocast or compile, else the round runs unmerged. Rows record
+            ``lora_merged``.
         eval_action: discrete actions only: ``"sample"`` (from the softmax of the logits, one seeded
             stream per episode: DT's Atari protocol) or ``"argmax"`` (LaMo's Atari code).
         rank, world_size: a torchrun run splits each round's ``len(targets) * episodes``
@@ -194,6 +200,7 @@ class Evaluator:
         compile: bool = False,
         compile_mode: str = "default",
         compile_backend: str = "inductor",
+        merge_lora: bool = True,
         eval_action: str = "sample",
         rank: int = 0,
         world_size: int = 1,
@@ -217,6 +224,8 @@ class Evaluator:
         self.device = torch.device(device)
         self.autocast_dtype = autocast_dtype
         self.compile, self.compile_mode, self.compile_backend = bool(compile), compile_mode, compile_backend
+        self.merge_lora = bool(merge_lora)
+        self._lora_merged = False
         if not 0 <= int(rank) < int(world_size):
             raise ValueError(f"rank must be in [0, world_size), got rank {rank} of {world_size}.")
         self.rank, self.world_size = int(rank), int(world_size)
@@ -290,8 +299,12 @@ class Evaluator:
             if self.autocast_dtype is not None
             else contextlib.nullcontext()
         )
+        # Merged LoRA only where it is exact up to fp32 rounding and eager (a compiled actor would
+        # recompile for the merged flag).
+        merge = self.merge_lora and self.autocast_dtype is None and not self.compile
         try:
-            with torch.no_grad(), autocast:
+            with torch.no_grad(), autocast, merged_lora(actor) if merge else contextlib.nullcontext(False) as merged:
+                self._lora_merged = bool(merged)
                 td = env.rollout(
                     self.max_episode_steps,
                     policy,
@@ -393,6 +406,7 @@ class Evaluator:
                     "truncated_share": float(c.mean()),
                     "max_episode_steps": self.max_episode_steps,
                     "action_selection": self.action_selection,
+                    "lora_merged": self._lora_merged,
                     "episodes": [
                         {"seed": int(s), "return": float(x), "length": int(n), "truncated": bool(t),
                          "normalized_score": float(z)}

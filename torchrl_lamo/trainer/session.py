@@ -22,6 +22,7 @@ from .config import BaseConfig, config_to_yaml
 from .data import load_offline_data, small_data_warning
 from .._utils.loggers import make_logger
 from .loop import OfflineTrainer
+from .optim import optimizer_record
 from .run_dir import RunDir
 
 __all__ = ["OfflineSession"]
@@ -173,7 +174,8 @@ class OfflineSession:
         return OfflineTrainer(
             run=self.run, model=policy, optimizer=optimizer, scheduler=scheduler,
             evaluate=lambda round_index: evaluator.evaluate(policy, round_index=round_index),
-            header=lambda: self.header(params, extra_header or {}), steps=cfg.steps, eval_every=cfg.eval_every,
+            header=lambda: self.header(params, {"optimizer": optimizer_record(optimizer), **(extra_header or {})}),
+            steps=cfg.steps, eval_every=cfg.eval_every,
             batch_size=cfg.batch_size, grad_clip=cfg.grad_clip, checkpoint_every=cfg.checkpoint_every,
             log_every=cfg.log_every, stop_after=cfg.stop_after, logger=self.logger, dist=self.dist,
             run_path=self.run_path,
