@@ -13,6 +13,8 @@ gpt2       LaMo fp32 training step, GPT-2-small shape (random weights), B 64, K 
 smol       the cpu preset's step: SmolLM2-135M (pre-trained GGUF), first 2 blocks, LoRA, B 16, K 10
 eval-smol  the evaluator's batched actor call at the cpu preset's batch (10 envs, K 10), no grad
 eval-gpt2  the same call on the GPT-2-shape actor
+c_attn     one GPT-2-small LoRA ``c_attn`` layer alone, forward + backward on [64, 60, 768] (the
+           out-of-place add isolated: the step's other work hides a ~2% change in 2 GPT-2 steps)
 
 Two copies of each row, built from the same seed, step in turn (A, B, A, B, ...); each timed step
 is reseeded so both copies draw the same dropout masks, and their losses are recorded side by side
@@ -27,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import json
 import os
 import statistics
 import sys
@@ -40,8 +43,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _common as C  # noqa: E402
 import profile_step as P  # noqa: E402  (its rows, inputs and FLOP counting)
 
-ROWS = ("gpt2", "smol", "eval-smol", "eval-gpt2")
-SHAPES = {"gpt2": (64, 20), "smol": (16, 10), "eval-smol": (10, 10), "eval-gpt2": (10, 10)}
+ROWS = ("gpt2", "smol", "eval-smol", "eval-gpt2", "c_attn")
+SHAPES = {"gpt2": (64, 20), "smol": (16, 10), "eval-smol": (10, 10), "eval-gpt2": (10, 10), "c_attn": (64, 20)}
 
 
 def _train_pair(which: str, args) -> tuple:
@@ -126,6 +129,45 @@ def eval_row(which: str, args) -> dict:
     return out
 
 
+def layer_row(args) -> dict:
+    """One GPT-2-small fused-QKV LoRA layer, forward + backward, peft's add vs the out-of-place one."""
+    from torchrl_lamo.modules.backbones import load_backbone
+    from torchrl_lamo.modules.backbones.kernels import use_out_of_place_lora_add
+
+    B, K = SHAPES["c_attn"]
+    layers = {}
+    for tag, on in (("before", False), ("after", True)):
+        bb = load_backbone("gpt2", pretrained=False, n_layers=1, seed=0)
+        bb.set_finetune_mode("lora", lora_rank=16, lora_alpha=32, lora_dropout=0.1)
+        use_out_of_place_lora_add(bb.lm, out_of_place=on and args.out_of_place_lora)
+        layers[tag] = bb.lm.transformer.h[0].attn.c_attn.train()
+    x = torch.randn(B, 3 * K, 768, generator=torch.Generator().manual_seed(0))
+    grad_out = torch.randn(B, 3 * K, 3 * 768, generator=torch.Generator().manual_seed(1))
+
+    def step(layer):
+        xi = x.clone().requires_grad_(True)
+        layer(xi).backward(grad_out)
+        g = xi.grad
+        layer.zero_grad(set_to_none=True)
+        return g
+
+    times = {"before": {"wall": [], "cpu": []}, "after": {"wall": [], "cpu": []}}
+    grads = {}
+    for i in range(args.warmup + args.reps * 5):
+        for tag, layer in layers.items():
+            torch.manual_seed(i)
+            t0, c0 = time.perf_counter(), time.process_time()
+            grads[tag] = step(layer)
+            if i >= args.warmup:
+                times[tag]["wall"].append(time.perf_counter() - t0)
+                times[tag]["cpu"].append(time.process_time() - c0)
+    med = {k: {"wall_s": statistics.median(v["wall"]), "cpu_s": statistics.median(v["cpu"])} for k, v in times.items()}
+    return {"batch": B, "context_len": K, "times": times, "median": med,
+            "speedup_wall": med["before"]["wall_s"] / med["after"]["wall_s"],
+            "speedup_cpu": med["before"]["cpu_s"] / med["after"]["cpu_s"],
+            "max_abs_input_grad_diff": float((grads["after"] - grads["before"]).abs().max())}
+
+
 def _summary(times: dict, flop: float, peak: dict) -> dict:
     med = {k: {"wall_s": statistics.median(v["wall"]), "cpu_s": statistics.median(v["cpu"])} for k, v in times.items()}
     per_cpu = peak["peak_flops_per_cpu_s"]
@@ -145,6 +187,8 @@ def write_markdown(r: dict, path: Path) -> None:
         f"Command: `{r['command']}`  ", f"CPU: {m['cpu_model']}, {m['cpu_cores']} cores, torch threads {r['threads']}, "
         f"torch {m['versions']['torch']}; load average {m['loadavg_start'][0]:.1f} at start, "
         f"{r.get('loadavg_end', [float('nan')])[0]:.1f} at end (a shared machine: trust per-CPU-s over wall).  ",
+        *[f"Rows added by `{a['command']}` (load average {a['machine']['loadavg_start'][0]:.1f} at its start).  "
+          for a in r.get("added_runs", [])],
         f"After = {', '.join(k for k, v in r['switches'].items() if v) or 'nothing'}.", "",
         "| row | before s (wall / CPU) | after s (wall / CPU) | speed-up wall / CPU | share of fp32 peak per CPU-s, "
         "before -> after | exactness |",
@@ -152,12 +196,14 @@ def write_markdown(r: dict, path: Path) -> None:
     ]
     for name, x in r["rows"].items():
         b, a = x["median"]["before"], x["median"]["after"]
-        sh = x["share_of_fp32_peak_per_cpu_s"]
+        sh = x.get("share_of_fp32_peak_per_cpu_s")
+        share = f"{100 * sh['before']:.1f}% -> {100 * sh['after']:.1f}%" if sh else "-"
         exact = (f"max rel loss diff {x['max_rel_loss_diff']:.1e}" if "max_rel_loss_diff" in x
+                 else f"max abs input-grad diff {x['max_abs_input_grad_diff']:.1e}" if "max_abs_input_grad_diff" in x
                  else f"max abs action diff {x['max_abs_action_diff']:.1e} (|a| up to {x['max_abs_action']:.2f})")
         lines.append(f"| {name} (B {x['batch']}, K {x['context_len']}) | {b['wall_s']:.3f} / {b['cpu_s']:.3f} | "
                      f"{a['wall_s']:.3f} / {a['cpu_s']:.3f} | {x['speedup_wall']:.3f}x / {x['speedup_cpu']:.3f}x | "
-                     f"{100 * sh['before']:.1f}% -> {100 * sh['after']:.1f}% | {exact} |")
+                     f"{share} | {exact} |")
     lines += ["", "Medians over the interleaved repetitions (each row's `times` in the JSON). Rows `eval-*` time one "
               "`predict` call; the merge and restore, once per evaluation round, is `merge_and_restore_once`."]
     path.write_text("\n".join(lines) + "\n")
@@ -176,6 +222,7 @@ def main(argv=None) -> dict:
                        ("merge-lora-eval", "LoRA merged in the eval rows")):
         p.add_argument(f"--{flag}", action=argparse.BooleanOptionalAction, default=True, help=f"after: {what}")
     p.add_argument("--out", default=str(C.RESULTS / "cpu_speedups.json"))
+    p.add_argument("--merge-into", action="store_true", help="add the rows to the existing --out file")
     args = p.parse_args(argv)
     rows = [x for x in args.rows.split(",") if x]
     bad = [x for x in rows if x not in ROWS]
@@ -187,8 +234,13 @@ def main(argv=None) -> dict:
          "switches": {"fused_adamw": args.fused_adamw, "out_of_place_lora": args.out_of_place_lora,
                       "merge_lora_eval": args.merge_lora_eval}, "rows": {}}
     out = Path(args.out)
+    if args.merge_into:  # add rows to an earlier run's file (its own command and machine kept beside them)
+        earlier = json.loads(out.read_text())
+        earlier.setdefault("added_runs", []).append({k: r[k] for k in ("command", "machine", "threads", "switches")})
+        r = {**earlier, "rows": earlier["rows"]}
     for name in rows:
-        r["rows"][name] = eval_row(name, args) if name.startswith("eval") else train_row(name, args)
+        r["rows"][name] = (layer_row(args) if name == "c_attn" else eval_row(name, args) if name.startswith("eval")
+                           else train_row(name, args))
         r["loadavg_end"] = list(os.getloadavg())
         C.write_json(out, r)
         write_markdown(r, out.with_suffix(".md"))
