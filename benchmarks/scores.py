@@ -50,10 +50,8 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _common as C  # noqa: E402
 
-from torchrl_lamo.sweep.grid import METHODS  # noqa: E402
-
 ROOT = C.ROOT
-# The paper's column and a label per algorithm; script and flags are the sweep's built-in methods.
+# The paper's column and a label per algorithm; each one's script and flags are in the method table.
 _LABELS = {
     "lamo": dict(paper="LaMo", label="LaMo (ours)"),
     "dt-paper": dict(paper="DT", label="DT, paper's (LaMo code path)"),
@@ -68,12 +66,8 @@ _LABELS = {
     "td3bc": dict(paper=None, label="TD3+BC"),
 }
 DEFAULT_ALGOS = ("lamo", "dt-paper", "torchrl-dt", "bc")  # the committed cpu-preset table
-# Methods a grid file defines by a spec (not sweep built-ins): their script and flags.
-_SPECS = {"lamo-lm0.1": dict(script="examples/offline_lamo.py", args=["--lm-weight", "0.1"]),
-          "lamo-lm0": dict(script="examples/offline_lamo.py", args=["--lm-weight", "0"])}
-ALGOS = {name: dict(script=(METHODS.get(name) or _SPECS[name])["script"],
-                    extra=list((METHODS.get(name) or _SPECS[name])["args"]), **v)
-         for name, v in _LABELS.items()}
+ALGOS = _LABELS
+METHOD_TABLE = ROOT / "benchmarks" / "grids" / "methods.yaml"  # name -> script and flags, for every algorithm here
 
 # LAMO_FACTS.md: MuJoCo medium, normalised, mean of 3 seeds: LaMo / DT / CQL / IQL / BC.
 PAPER = {
@@ -669,7 +663,7 @@ def main(argv=None) -> dict:
     run_args, session_args = split_extra(extra)
     grid = grid if args.grid else Grid.from_dict(dict(
         name=f"scores-{args.preset}", root=str(ROOT), out=str(runs_dir), preset=args.preset, tasks=tasks,
-        ratios=ratios, seeds=seeds, methods={a: ({} if a in METHODS else _SPECS[a]) for a in algos},
+        ratios=ratios, seeds=seeds, methods=algos, method_table=str(METHOD_TABLE),
         args=run_args, session_args=session_args, datasets=datasets, retries=args.retries, timeout_s=args.timeout,
         env={"HF_HUB_OFFLINE": "1"}), source="benchmarks/scores.py")
     kw = dict(max_concurrent=args.max_concurrent or (1 if args.engine == "local" else None))

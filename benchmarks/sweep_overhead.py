@@ -45,12 +45,13 @@ def _grid(kind: str, n: int, out: Path):
     from torchrl_lamo.sweep import Grid
 
     if kind == "trivial":
-        methods = {"noop": {"script": "benchmarks/sweep_overhead.py", "args": ["--cell"]}}
+        methods = {"noop": {"script": str(Path(__file__).resolve()), "args": ["--cell"]}}
         args = []
     else:
         methods = ["lamo"]
         args = ["--generate-transitions", "2000"]
     return Grid.from_dict(dict(name=f"overhead-{kind}", root=str(ROOT), out=str(out), preset="smoke",
+                               method_table=str(ROOT / "benchmarks" / "grids" / "methods.yaml"),
                                tasks=["hopper"], ratios=[1], seeds=list(range(n)), methods=methods, args=args,
                                session_args=["--threads", "1", "--no-progress"] if kind == "smoke" else [],
                                retries=0), source="benchmarks/sweep_overhead.py")

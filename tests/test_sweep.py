@@ -29,8 +29,9 @@ from torchrl_lamo.trainer.config import UsageError
 ROOT = Path(__file__).resolve().parents[1]
 STEPS = 40  # long enough that a kill after the first checkpoint (step 4) lands before the end
 
+LAMO = str(ROOT / "examples" / "offline_lamo.py")
 SMOKE_GRID = {
-    "root": str(ROOT), "preset": "smoke", "tasks": ["hopper"], "ratios": [1], "seeds": [0, 1], "methods": ["lamo"],
+    "root": str(ROOT), "method_table": str(ROOT / "benchmarks" / "grids" / "methods.yaml"), "preset": "smoke", "tasks": ["hopper"], "ratios": [1], "seeds": [0, 1], "methods": ["lamo"],
     "args": ["--generate-transitions", "0", "--steps", str(STEPS), "--eval-every", str(STEPS // 2),
              "--checkpoint-every", "4"],
     "session_args": ["--threads", "1", "--no-progress"], "retries": 1,
@@ -204,7 +205,7 @@ def test_local_engine_notes_idle_or_oversubscribed_cores(tmp_path):
     from torchrl_lamo.sweep.engines import cpu_use_note
 
     g = Grid.from_dict({**SMOKE_GRID, "out": str(tmp_path), "methods": {"lamo": {}, "wide": {
-        "script": "examples/offline_lamo.py", "resources": {"cpus": 2}}}})
+        "script": LAMO, "resources": {"cpus": 2}}}})
     narrow = [c for c in g.cells() if c.method == "lamo"]  # 2 cells of 1 CPU
     note = cpu_use_note(g, narrow, max_concurrent=1, cores=2)
     assert "use 1 of this machine's 2 cores" in note and "--max-concurrent 2" in note
@@ -224,7 +225,7 @@ def test_torchrun_and_gpu_cells_command_and_resources(tmp_path):
 
     g = Grid.from_dict({**SMOKE_GRID, "out": str(tmp_path), "methods": {
         "lamo": {"resources": {"cpus": 2, "gpus": 0.25}},
-        "ddp": {"script": "examples/offline_lamo.py", "args": ["--batch-size", "16"],
+        "ddp": {"script": LAMO, "args": ["--batch-size", "16"],
                 "resources": {"gpus": 4, "nproc": 4}}}})
     lamo, ddp = g.cells()[:2]
     assert ray_resources(g, lamo) == {"CPU": 2.0, "GPU": 0.25}
@@ -253,7 +254,9 @@ def test_run_folder_names_agree_with_run_dir():
     ({"seeds": None}, "seeds is missing"),
     ({"seeds": [0, 0]}, "seeds lists a value twice"),
     ({"taks": ["hopper"]}, "unknown field 'taks'"),
-    ({"methods": ["nope"]}, "methods.nope is not a built-in method"),
+    ({"methods": ["nope"]}, "methods.nope is not in the method table .*methods.yaml"),
+    ({"methods": ["lamo"], "method_table": None}, "methods.lamo is not defined: the grid has no method_table"),
+    ({"method_table": "nope.yaml"}, "method_table: .*nope.yaml is not a file"),
     ({"methods": {"x": {"script": "examples/nope.py"}}}, "methods.x.script: examples/nope.py is not a file"),
     ({"methods": {"lamo": {"resources": {"gpus": 1.5}}}}, "methods.lamo.resources.gpus: 1.5 is more than one GPU"),
     ({"methods": {"lamo": {"resources": {"nproc": 2, "gpus": 1}}}}, "takes one GPU per process; set gpus: 2"),
@@ -337,7 +340,8 @@ def test_score_table_default_prefix_never_overwrites_the_comparison_table(tmp_pa
                         *base])["out_prefix"] == str(tmp_path / "t")
 
 
-@pytest.mark.parametrize("path", sorted((ROOT / "benchmarks" / "grids").glob("*.yaml")), ids=lambda p: p.stem)
+@pytest.mark.parametrize("path", sorted(p for p in (ROOT / "benchmarks" / "grids").glob("*.yaml")
+                                         if p.name != "methods.yaml"), ids=lambda p: p.stem)
 def test_committed_grids_load_and_their_methods_have_score_labels(path, monkeypatch):
     """Every grid file in benchmarks/grids parses, keeps its records apart from its run folders, and
     names only methods the score table can label (so --collect never fails on it)."""

@@ -18,6 +18,7 @@ preset: cpu
 tasks: [breakout]
 ratios: [1]
 seeds: [0, 1, 2]
+method_table: methods.yaml   # names -> scripts, relative to this folder
 methods: [lamo, dt-paper, bc]
 session_args: [--no-progress]
 retries: 1

@@ -31,6 +31,7 @@ tasks: [hopper, walker2d]
 ratios: [0.01]
 seeds: [0, 1, 2, 3, 4, 5]
 args: [--generate-transitions, "1000000"]   # the canonical medium-v0 (the cpu preset's default is a 50K one)
+method_table: methods.yaml   # names -> scripts, relative to this folder
 methods:
   lamo: {args: [--steps, "2000", --eval-every, "250"]}
   lamo-no-pretrain: {args: [--steps, "2000", --eval-every, "250"]}

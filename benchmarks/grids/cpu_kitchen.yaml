@@ -22,9 +22,10 @@ preset: cpu
 tasks: [kitchen-partial]
 ratios: [1]
 seeds: [0, 1, 2]
+method_table: methods.yaml   # names -> scripts, relative to this folder
 methods:
   lamo: {args: [--steps, "2000", --eval-every, "250"]}
-  lamo-lm0.1: {script: examples/offline_lamo.py, args: [--lm-weight, "0.1", --lm-batch-size, "1", --lm-block-len, "256",
+  lamo-lm0.1: {args: [--lm-batch-size, "1", --lm-block-len, "256",
                                                        --steps, "2000", --eval-every, "250"]}
   dt-paper: {args: [--steps, "2000", --eval-every, "250"]}
   bc: {args: [--steps, "2000", --eval-every, "250"]}

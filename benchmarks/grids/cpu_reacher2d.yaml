@@ -19,9 +19,10 @@ preset: cpu
 tasks: [reacher2d]
 ratios: [1]
 seeds: [0, 1, 2]
+method_table: methods.yaml   # names -> scripts, relative to this folder
 methods:
   lamo: {}
-  lamo-lm0.1: {script: examples/offline_lamo.py, args: [--lm-weight, "0.1", --lm-batch-size, "1", --lm-block-len, "256"]}
+  lamo-lm0.1: {args: [--lm-batch-size, "1", --lm-block-len, "256"]}
   dt-paper: {}
   bc: {}
 session_args: [--no-progress]

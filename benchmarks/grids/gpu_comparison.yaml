@@ -24,6 +24,7 @@ tasks: [hopper, walker2d]
 ratios: [0.005, 0.01]
 seeds: [0, 1, 2, 3, 4]
 args: [--generate-transitions, "1000000"]
+method_table: methods.yaml   # names -> scripts, relative to this folder
 methods:
   lamo: {args: [--steps, "20000", --eval-every, "2500"], resources: {cpus: 4, gpus: 0.25}}
   lamo-no-pretrain: {args: [--steps, "20000", --eval-every, "2500"], resources: {cpus: 4, gpus: 0.25}}

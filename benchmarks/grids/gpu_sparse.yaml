@@ -25,9 +25,10 @@ preset: paper
 tasks: [reacher2d, kitchen-partial]
 ratios: [1]
 seeds: [0, 1, 2]
+method_table: methods.yaml   # names -> scripts, relative to this folder
 methods:
   lamo: {args: [--steps, "20000", --eval-every, "2500"], resources: {cpus: 4, gpus: 0.25}}
-  lamo-lm0: {script: examples/offline_lamo.py, args: [--lm-weight, "0", --steps, "20000", --eval-every, "2500"],
+  lamo-lm0: {args: [--steps, "20000", --eval-every, "2500"],
              resources: {cpus: 4, gpus: 0.25}}
   dt-paper: {args: [--steps, "20000", --eval-every, "2500"], resources: {cpus: 4, gpus: 0.25}}
   bc: {args: [--steps, "20000", --eval-every, "2500"], resources: {cpus: 4, gpus: 0.25}}

@@ -1,4 +1,4 @@
-"""Sweeps over (task, ratio, seed, method) grids: every cell one run of an example script,
+"""Sweeps over (task, ratio, seed, method) grids: every cell one run of a method's script,
 on this machine (``local``), on Ray (``ray``) or through submitit (``submitit``), with finished
 cells skipped, failed ones retried (resumed from their checkpoint) and every ``results.json``
 collected into one score table. ``python -m torchrl_lamo.sweep GRID.yaml``; ``docs/sweeps.md``.
@@ -7,8 +7,8 @@ The top part of the package: it may import ``trainer`` and everything below, not
 """
 
 from .cli import main, run_sweep
-from .grid import METHODS, Cell, Grid, Method, Resources, load_grid
+from .grid import Cell, Grid, Method, Resources, load_grid, load_method_table
 from .table import collect, format_markdown, table_rows
 
-__all__ = ["METHODS", "Cell", "Grid", "Method", "Resources", "collect", "format_markdown", "load_grid", "main",
-           "run_sweep", "table_rows"]
+__all__ = ["Cell", "Grid", "Method", "Resources", "collect", "format_markdown", "load_grid", "load_method_table",
+           "main", "run_sweep", "table_rows"]

@@ -1,6 +1,6 @@
 """``python -m torchrl_lamo.sweep._resolve``: the configs example scripts would run with, many at once.
 
-Reads a JSON list of ``{"script": PATH, "argv": [...]}`` on stdin; imports each script once by
+Reads a JSON list of ``{"script": PATH, "argv": [...]}`` (or ``{"module": NAME, ...}``) on stdin; imports each script once by
 path (as ``python SCRIPT`` would: its folder first on ``sys.path``, ``__name__`` not
 ``"__main__"``, so its ``cli(main)`` does not run), calls ``main(argv + ["--print-config"])``
 (``parse_config`` prints the checked config and raises ``SystemExit(0)`` before any work) and
@@ -23,6 +23,7 @@ import dataclasses
 import importlib.util
 import io
 import json
+import os
 import sys
 from pathlib import Path
 from typing import Any
@@ -42,17 +43,24 @@ def _defaults(config_cls) -> dict[str, Any]:
     return out
 
 
-def _load(script: str, index: int):
-    """The script as a module, with its ``parse_config`` wrapped to remember the config class."""
-    path = Path(script).resolve()
-    sys.path.insert(0, str(path.parent))
-    spec = importlib.util.spec_from_file_location(f"_sweep_resolved_script_{index}", path)
-    if spec is None or spec.loader is None:
-        raise ImportError(f"{script}: not a Python file")
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod  # dataclasses look their module up there
-    with contextlib.redirect_stdout(sys.stderr):
-        spec.loader.exec_module(mod)
+def _load(script: str | None, index: int, module: str | None = None):
+    """The script (or the installed ``module``) as a module, with its ``parse_config`` wrapped to
+    remember the config class."""
+    if module is not None:
+        sys.path.insert(0, os.getcwd())  # as ``python -m`` in the trial's working folder
+        with contextlib.redirect_stdout(sys.stderr):
+            mod = importlib.import_module(module)
+        script = module
+    else:
+        path = Path(script).resolve()
+        sys.path.insert(0, str(path.parent))
+        spec = importlib.util.spec_from_file_location(f"_sweep_resolved_script_{index}", path)
+        if spec is None or spec.loader is None:
+            raise ImportError(f"{script}: not a Python file")
+        mod = importlib.util.module_from_spec(spec)
+        sys.modules[spec.name] = mod  # dataclasses look their module up there
+        with contextlib.redirect_stdout(sys.stderr):
+            spec.loader.exec_module(mod)
     if not callable(getattr(mod, "main", None)):
         raise ImportError(f"{script} has no main(argv)")
     seen: list = []
@@ -77,14 +85,15 @@ def resolve(requests: list[dict[str, Any]]) -> list[dict[str, Any]]:
     modules: dict[str, Any] = {}
     out = []
     for i, req in enumerate(requests):
-        script, argv = req["script"], list(req["argv"])
+        script, module, argv = req.get("script"), req.get("module"), list(req["argv"])
+        key = f"-m {module}" if module else script
         try:
-            if script not in modules:
+            if key not in modules:
                 try:
-                    modules[script] = _load(script, len(modules))
+                    modules[key] = _load(script, len(modules), module)
                 except Exception as err:  # noqa: BLE001 - reported per request
-                    modules[script] = err
-            loaded = modules[script]
+                    modules[key] = err
+            loaded = modules[key]
             if isinstance(loaded, BaseException):
                 raise loaded
             mod, seen = loaded

@@ -124,13 +124,12 @@ def cell_command(grid: Grid, cell: Cell, state: str = "new") -> list[str]:
     ``python -m torchrl_lamo.sweep._torchrun``, torchrun in the sweep's interpreter)."""
     m = grid.method(cell.method)
     run_dir = grid.run_dir(cell)
-    script = str(grid.root / m.script)
     launcher = [sys.executable]
     if m.resources.nproc > 1:  # torchrun, exiting 130 / 143 after a signal (sweep/_torchrun.py)
         launcher += ["-m", "torchrl_lamo.sweep._torchrun", "--standalone", "--nproc_per_node", str(m.resources.nproc)]
     if state == "checkpoint":
-        return [*launcher, script, "--resume", str(run_dir), *grid.session_args]
-    cmd = [*launcher, script, "--preset", m.preset or grid.preset, "--env", cell.task, "--ratio", f"{cell.ratio:g}",
+        return [*launcher, *m.target, "--resume", str(run_dir), *grid.session_args]
+    cmd = [*launcher, *m.target, "--preset", m.preset or grid.preset, "--env", cell.task, "--ratio", f"{cell.ratio:g}",
            "--seed", str(cell.seed), "--out", str(run_dir), *grid.args, *m.args]
     if cell.task in grid.datasets:
         cmd += ["--dataset", grid.datasets[cell.task]]
@@ -138,6 +137,14 @@ def cell_command(grid: Grid, cell: Cell, state: str = "new") -> list[str]:
     if state == "started":
         cmd.append("--overwrite")  # an unfinished run without a checkpoint: start it again
     return cmd
+
+
+def target_index(grid: Grid, cell: Cell, cmd: list[str]) -> int:
+    """Where the method's script (or ``-m module``) starts in ``cmd``, after any launcher;
+    -1 when it is not there (a command of another script)."""
+    target = list(grid.method(cell.method).target)
+    start = 3 if len(cmd) > 2 and cmd[1:3] == ["-m", "torchrl_lamo.sweep._torchrun"] else 1
+    return next((i for i in range(start, len(cmd) - len(target) + 1) if cmd[i:i + len(target)] == target), -1)
 
 
 def trial_env(grid: Grid, cell: Cell) -> dict[str, str]:

@@ -1,14 +1,18 @@
 """The sweep's grid (``GRID.yaml``) as typed dataclasses, checked before any work starts.
 
-A grid is every ``(task, ratio, seed, method)`` cell; each cell is one run of an example
+A grid is every ``(task, ratio, seed, method)`` cell; each cell is one run of a method's
 script into ``<out>/<method>/<task>-r<ratio>-s<seed>``. ``docs/sweeps.md`` documents
-every field; :data:`METHODS` holds the built-in methods a grid may name without a spec.
-Every error is a :class:`UsageError` whose one line names the field and the fix.
+every field. A method names what it runs: ``script:`` (a path relative to the file that names
+it: the grid, or the method table it reads with ``method_table:``) or ``module:`` (run as
+``python -m``), so a grid works from any folder and with an installed package; the library
+holds no checkout paths. Every error is a :class:`UsageError` whose one line names the file,
+the field and the fix.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import importlib.util
 import math
 import os
 import shlex
@@ -20,25 +24,11 @@ from .._utils.errors import UsageError
 from ..envs.tasks import get_task, known_tasks
 from ..trainer.config import SESSION_FIELDS
 
-__all__ = ["METHODS", "Cell", "Grid", "Method", "Resources", "load_grid"]
+__all__ = ["Cell", "Grid", "Method", "Resources", "load_grid", "load_method_table"]
 
-# Built-in methods: name -> (script under the grid's root, its flags). A grid names them
-# (``methods: [lamo, bc]``) or gives its own spec (``methods: {name: {script: ..., args: ...}}``).
-METHODS: dict[str, dict[str, Any]] = {
-    "lamo": dict(script="examples/offline_lamo.py", args=[]),
-    "dt-paper": dict(script="examples/offline_lamo.py", args=["--ablation", "dt-paper"]),
-    "lamo-no-pretrain": dict(script="examples/offline_lamo.py", args=["--ablation", "no-pretrain"]),
-    "wiki-rl": dict(script="examples/offline_lamo.py", args=["--ablation", "wiki-rl"]),
-    "torchrl-dt": dict(script="examples/offline_dt.py", args=[]),
-    "bc": dict(script="examples/offline_bc.py", args=[]),
-    "iql": dict(script="examples/offline_iql.py", args=[]),
-    "cql": dict(script="examples/offline_cql.py", args=[]),
-    "td3bc": dict(script="examples/offline_td3bc.py", args=[]),
-}
-
-GRID_FIELDS = ("name", "root", "out", "preset", "tasks", "ratios", "seeds", "methods", "args", "session_args",
-               "datasets", "env", "retries", "timeout_s", "records")
-METHOD_FIELDS = ("script", "args", "preset", "resources")
+GRID_FIELDS = ("name", "root", "out", "preset", "tasks", "ratios", "seeds", "methods", "method_table", "args",
+               "session_args", "datasets", "env", "retries", "timeout_s", "records")
+METHOD_FIELDS = ("script", "module", "args", "preset", "resources")
 RESOURCE_FIELDS = ("cpus", "gpus", "nproc")
 
 
@@ -54,11 +44,24 @@ class Resources:
 
 @dataclass(frozen=True)
 class Method:
+    """What a method runs: ``script`` (an absolute path) or ``module`` (``python -m``), and its flags."""
+
     name: str
-    script: str  # path relative to the grid's root (or absolute)
+    script: str | None = None  # absolute path of the script, resolved from the file that named it
     args: tuple[str, ...] = ()  # flags of a fresh run (never on --resume: the run keeps its saved config)
     preset: str | None = None  # None: the grid's preset
     resources: Resources = field(default_factory=Resources)
+    module: str | None = None  # an importable module run as ``python -m module`` (instead of a script)
+    entry: tuple[str, ...] = ()  # how records name the target: the script relative to the grid's folder, or -m NAME
+
+    @property
+    def target(self) -> tuple[str, ...]:
+        """The argv tokens after the interpreter (or torchrun's options) that start this method."""
+        return ("-m", self.module) if self.module else (str(self.script),)
+
+    @property
+    def shown(self) -> str:
+        return " ".join(self.entry or self.target)
 
 
 @dataclass(frozen=True)
@@ -83,7 +86,7 @@ class Grid:
     """A checked grid; build it with :func:`load_grid` (a file) or :meth:`Grid.from_dict`."""
 
     name: str
-    root: Path  # scripts are relative to it; trials run with it as their working folder
+    root: Path  # trials run with it as their working folder
     out: Path  # run folders: <out>/<method>/<task>-r<ratio>-s<seed>
     preset: str
     tasks: tuple[str, ...]
@@ -98,6 +101,8 @@ class Grid:
     timeout_s: float | None = None  # one attempt is killed after this long
     records: Path | None = None  # finished cells' results, kept apart from the run folders (sweep/records.py)
     source: str = "GRID.yaml"
+    folder: Path | None = None  # the grid file's folder: method scripts (and method_table) are relative to it
+    method_table: Path | None = None  # the method table the grid's names come from (load_method_table)
 
     # ------------------------------------------------------------------ cells
     def cells(self) -> list[Cell]:
@@ -114,24 +119,28 @@ class Grid:
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
         d["root"], d["out"] = str(self.root), str(self.out)
-        d["records"] = None if self.records is None else str(self.records)
+        for key in ("records", "folder", "method_table"):
+            d[key] = None if d[key] is None else str(d[key])
         return d
 
     # ------------------------------------------------------------------ parsing
     @classmethod
-    def from_dict(cls, values: Any, *, source: str = "GRID.yaml", base: Path | None = None) -> Grid:
-        """Check ``values`` (a parsed GRID.yaml); relative ``root`` / ``out`` resolve against ``base``
-        (default: the current folder)."""
+    def from_dict(cls, values: Any, *, source: str = "GRID.yaml", base: Path | None = None,
+                  folder: Path | None = None) -> Grid:
+        """Check ``values`` (a parsed GRID.yaml); relative ``root`` / ``out`` / ``records`` resolve
+        against ``base`` (default: the current folder), method scripts and ``method_table`` against
+        ``folder``, the grid file's folder (default: ``base``)."""
         if not isinstance(values, dict):
             raise UsageError(f"{source}: expected a mapping of field: value (tasks, ratios, seeds, methods, ...).")
         unknown = sorted(set(values) - set(GRID_FIELDS))
         if unknown:
             raise UsageError(f"{source}: unknown field {unknown[0]!r}; the fields are {', '.join(GRID_FIELDS)}.")
         base = Path(base or os.getcwd())
+        folder = Path(folder or base).resolve()
         name = str(values.get("name") or Path(source).stem)
         root = (base / str(values.get("root") or ".")).resolve()
         if not root.is_dir():
-            raise UsageError(f"{source}: root {root} is not a folder; set root: to the repository holding the scripts.")
+            raise UsageError(f"{source}: root {root} is not a folder; set root: to the folder the runs should start in.")
         out = (base / str(values.get("out") or Path("runs") / "sweeps" / name)).resolve()
         records = values.get("records")
         if records is not None and (not isinstance(records, str) or not records):
@@ -165,7 +174,13 @@ class Grid:
             if len(set(items)) != len(items):
                 raise UsageError(f"{source}: {fname} lists a value twice; list each once.")
 
-        methods = _methods(values.get("methods"), source, root)
+        table_path = values.get("method_table")
+        if table_path is not None and (not isinstance(table_path, str) or not table_path):
+            raise UsageError(f"{source}: method_table must be the path of a methods YAML (relative to the grid's "
+                             f"folder {folder}), e.g. method_table: methods.yaml, got {table_path!r}.")
+        table_path = None if table_path is None else (folder / table_path).resolve()
+        table = {} if table_path is None else load_method_table(table_path, grid=source)
+        methods = _methods(values.get("methods"), source, folder, table, table_path)
         args = _args(values.get("args"), "args", source)
         session_args = _args(values.get("session_args"), "session_args", source)
         _check_session_args(session_args, source)
@@ -190,24 +205,51 @@ class Grid:
                    ratios=tuple(ratios), seeds=tuple(seeds), methods=methods, args=args, session_args=session_args,
                    datasets={str(k): v for k, v in datasets.items()}, env={str(k): str(v) for k, v in env.items()},
                    retries=retries, timeout_s=None if timeout is None else float(timeout), records=records,
-                   source=source)
+                   source=source, folder=folder, method_table=table_path)
 
 
 def load_grid(path: str | os.PathLike, **overrides: Any) -> Grid:
     """Read and check a GRID.yaml; ``overrides`` replace its fields (the command line's ``--out`` ...).
-    Relative paths in the file resolve against the current folder."""
-    import yaml
-
+    Its ``out``, ``root`` and ``records`` resolve against the current folder; method scripts and
+    ``method_table`` against the file's own folder."""
     path = Path(path)
-    try:
-        values = yaml.safe_load(path.read_text())
-    except OSError as err:
-        raise UsageError(f"{path}: cannot read it ({err.strerror or err}); pass the path of a GRID.yaml.") from None
-    except yaml.YAMLError as err:
-        raise UsageError(f"{path}: not valid YAML ({str(err).splitlines()[0]}).") from None
+    values = _read_yaml(path, "a GRID.yaml")
     if isinstance(values, dict):
         values = {**values, **{k: v for k, v in overrides.items() if v is not None}}
-    return Grid.from_dict(values, source=str(path))
+    return Grid.from_dict(values, source=str(path), folder=path.resolve().parent)
+
+
+def load_method_table(path: str | os.PathLike, *, grid: str | None = None) -> dict[str, dict[str, Any]]:
+    """A method table (``name: {script | module, args, preset, resources}``): the methods a grid
+    may name without a spec. Each ``script`` is resolved against the table's own folder here;
+    the result maps a name to its spec, ready for a grid's ``methods``. ``grid`` names the grid
+    that reads it, for the messages."""
+    path = Path(path).resolve()
+    if grid is not None and not path.is_file():
+        raise UsageError(f"{grid}: method_table: {path} is not a file; give the path of the methods YAML "
+                         "relative to the grid's folder (benchmarks/grids/methods.yaml in a checkout).")
+    values = _read_yaml(path, "a methods YAML")
+    if not isinstance(values, dict) or not all(isinstance(v, dict) for v in values.values()):
+        raise UsageError(f"{path}: a method table maps each name to a spec, e.g. "
+                         "lamo: {script: ../train_lamo.py, args: [--lr, '1e-4']}.")
+    out = {}
+    for name, spec in values.items():
+        spec = dict(spec)
+        if isinstance(spec.get("script"), str) and spec["script"]:
+            spec["script"] = str((path.parent / spec["script"]).resolve())
+        out[str(name)] = spec
+    return out
+
+
+def _read_yaml(path: Path, what: str) -> Any:
+    import yaml
+
+    try:
+        return yaml.safe_load(path.read_text())
+    except OSError as err:
+        raise UsageError(f"{path}: cannot read it ({err.strerror or err}); pass the path of {what}.") from None
+    except yaml.YAMLError as err:
+        raise UsageError(f"{path}: not valid YAML ({str(err).splitlines()[0]}).") from None
 
 
 # ---------------------------------------------------------------------- helpers
@@ -253,17 +295,19 @@ def _flag(name: str) -> str:
     return "--" + name.replace("_", "-")
 
 
-def _methods(v: Any, source: str, root: Path) -> tuple[Method, ...]:
+def _methods(v: Any, source: str, folder: Path, table: dict[str, dict[str, Any]],
+             table_path: Path | None) -> tuple[Method, ...]:
     if v is None or v == [] or v == {}:
-        raise UsageError(f"{source}: methods is missing; name built-in ones ({', '.join(METHODS)}), e.g. "
-                         "methods: [lamo, bc], or give specs: methods: {name: {script: ..., args: [...]}}.")
+        raise UsageError(f"{source}: methods is missing; name some of the method table's ({', '.join(table) or 'none'}"
+                         "), e.g. methods: [lamo, bc], or give specs: methods: {name: {script: ..., args: [...]}}.")
     if isinstance(v, str):
         v = [v]
     if isinstance(v, (list, tuple)):
         specs: dict[str, Any] = {}
         for name in v:
             if not isinstance(name, str):
-                raise UsageError(f"{source}: methods: {name!r} is not a method name; use one of {', '.join(METHODS)}.")
+                raise UsageError(f"{source}: methods: {name!r} is not a method name; use one of "
+                                 f"{', '.join(table) or 'the method table (method_table:)'}.")
             if name in specs:
                 raise UsageError(f"{source}: methods: {name} is listed twice; list each once.")
             specs[name] = None
@@ -271,37 +315,64 @@ def _methods(v: Any, source: str, root: Path) -> tuple[Method, ...]:
         specs = dict(v)
     else:
         raise UsageError(f"{source}: methods must be a list of names or a mapping name: spec.")
-    out = []
-    for name, spec in specs.items():
-        name = str(name)
-        where = f"methods.{name}"
-        if spec is None:
-            if name not in METHODS:
-                raise UsageError(f"{source}: {where} is not a built-in method ({', '.join(METHODS)}); "
-                                 f"give it a spec: {name}: {{script: examples/....py, args: [...]}}.")
-            spec = {}
-        if not isinstance(spec, dict):
-            raise UsageError(f"{source}: {where} must be a mapping (script, args, preset, resources).")
-        unknown = sorted(set(spec) - set(METHOD_FIELDS))
-        if unknown:
-            raise UsageError(f"{source}: {where}: unknown field {unknown[0]!r}; the fields are "
-                             f"{', '.join(METHOD_FIELDS)}.")
-        base = METHODS.get(name, {})
-        script = spec.get("script", base.get("script"))
+    return tuple(_method(str(name), spec, source, folder, table, table_path) for name, spec in specs.items())
+
+
+def _method(name: str, spec: Any, source: str, folder: Path, table: dict[str, dict[str, Any]],
+            table_path: Path | None) -> Method:
+    where = f"methods.{name}"
+    if spec is None:
+        if name not in table:
+            known = (f"not in the method table {table_path} ({', '.join(table)})" if table_path is not None
+                     else "not defined: the grid has no method_table")
+            raise UsageError(f"{source}: {where} is {known}; give it a spec: {name}: {{script: PATH relative to "
+                             f"{folder}, args: [...]}}, or set method_table: to a table that has it.")
+        spec = {}
+    if not isinstance(spec, dict):
+        raise UsageError(f"{source}: {where} must be a mapping (script or module, args, preset, resources).")
+    unknown = sorted(set(spec) - set(METHOD_FIELDS))
+    if unknown:
+        raise UsageError(f"{source}: {where}: unknown field {unknown[0]!r}; the fields are "
+                         f"{', '.join(METHOD_FIELDS)}.")
+    if "script" in spec and "module" in spec:
+        raise UsageError(f"{source}: {where} gives both script and module; keep one.")
+    # A spec's own script/module (relative to the grid's folder) replaces the table's; the table's
+    # flags stay (dt-paper keeps its --ablation) and a spec's come after them.
+    base = {} if ("script" in spec or "module" in spec) else {k: table.get(name, {}).get(k)
+                                                               for k in ("script", "module")}
+    base_args = table.get(name, {}).get("args")
+    origin = table_path if base.get("script") or base.get("module") else source
+    script, module = spec.get("script", base.get("script")), spec.get("module", base.get("module"))
+    if module is not None:
+        if not isinstance(module, str) or not module or script is not None:
+            raise UsageError(f"{origin}: {where}.module must be an importable module name, e.g. module: mypkg.train.")
+        try:
+            found = importlib.util.find_spec(module)
+        except (ImportError, ValueError):
+            found = None
+        if found is None:
+            raise UsageError(f"{origin}: {where}.module: {module} is not importable here; install the package "
+                             "that holds it, or give script: PATH instead.")
+        entry: tuple[str, ...] = ("-m", module)
+    else:
         if not isinstance(script, str) or not script:
-            raise UsageError(f"{source}: {where}.script is missing; give the example script, e.g. "
-                             "script: examples/offline_lamo.py.")
-        if not (root / script).is_file():
-            raise UsageError(f"{source}: {where}.script: {script} is not a file under {root}; run from the "
-                             "repository root or set root: to it.")
-        # A built-in's own flags stay (lamo-no-pretrain keeps its --ablation); a spec's come after them.
-        args = tuple(base.get("args", ())) + (_args(spec["args"], f"{where}.args", source) if "args" in spec else ())
-        preset = spec.get("preset")
-        if preset is not None and (not isinstance(preset, str) or not preset):
-            raise UsageError(f"{source}: {where}.preset must be a preset name, got {preset!r}.")
-        out.append(Method(name=name, script=script, args=args, preset=preset,
-                          resources=_resources(spec.get("resources"), f"{where}.resources", source)))
-    return tuple(out)
+            raise UsageError(f"{source}: {where}.script is missing; give the script's path relative to the grid's "
+                             f"folder {folder} (e.g. script: train.py) or module: NAME.")
+        path = (folder / script).resolve()  # a table's scripts arrive absolute
+        if not path.is_file():
+            raise UsageError(f"{origin}: {where}.script: {script} is not a file (scripts are relative to the folder "
+                             f"of the file that names them, {folder if origin == source else table_path.parent}); "
+                             "fix the path, or give module: NAME for an installed one.")
+        script = str(path)
+        entry = (Path(os.path.relpath(path, folder)).as_posix(),)
+    args = _args(base_args, f"{where}.args", str(origin)) + (
+        _args(spec["args"], f"{where}.args", source) if "args" in spec else ())
+    preset = spec.get("preset", table.get(name, {}).get("preset"))
+    if preset is not None and (not isinstance(preset, str) or not preset):
+        raise UsageError(f"{source}: {where}.preset must be a preset name, got {preset!r}.")
+    resources = spec.get("resources", table.get(name, {}).get("resources"))
+    return Method(name=name, script=None if module is not None else script, module=module, args=args, preset=preset,
+                  resources=_resources(resources, f"{where}.resources", source), entry=entry)
 
 
 def _resources(v: Any, where: str, source: str) -> Resources:

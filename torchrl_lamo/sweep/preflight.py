@@ -12,7 +12,7 @@ them (it checks the grid's ``session_args``). The checks run in parallel, one pe
 The first failure is one :class:`UsageError` line naming the grid file, the cell, the script and
 the script's own error, e.g.::
 
-    error: grid.yaml: lamo hopper r=1 s=0: examples/offline_lamo.py: --preset smok: choose one of cpu, paper, smoke. No cell was started.
+    error: grid.yaml: lamo hopper r=1 s=0: ../../examples/offline_lamo.py: --preset smok: choose one of cpu, paper, smoke. No cell was started.
 
 A method's script must therefore accept ``--print-config`` (every script built on
 ``trainer.config.parse_config`` does).
@@ -27,7 +27,7 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from .._utils.errors import UsageError
-from .cell import cell_command, trial_env
+from .cell import cell_command, target_index, trial_env
 from .grid import Cell, Grid
 
 __all__ = ["PREFLIGHT_TIMEOUT_S", "preflight"]
@@ -38,8 +38,7 @@ PRINT_CONFIG = "--print-config"
 
 def _script_argv(grid: Grid, cell: Cell, cmd: list[str]) -> list[str]:
     """``cmd`` as ``python SCRIPT ARGS``: a torchrun cell's launcher dropped (parsing is per process)."""
-    script = str(grid.root / grid.method(cell.method).script)
-    return [cmd[0], *cmd[cmd.index(script):]]
+    return [cmd[0], *cmd[target_index(grid, cell, cmd):]]
 
 
 def _signature(argv: list[str]) -> tuple[str, ...]:
@@ -112,6 +111,6 @@ def preflight(grid: Grid, cells: list[Cell], states: dict[str, str]) -> None:
             errors = list(pool.map(lambda job: _run(grid, *job), checks))
     for (cell, argv), err in zip(checks, errors):
         if err is not None:
-            script = grid.method(cell.method).script
+            script = grid.method(cell.method).shown
             raise UsageError(f"{grid.source}: {cell.label()}: {script}: {err.rstrip('.')}. No cell was started; "
                              f"fix the grid's preset/args (or the method's) and run it again.")

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import datetime as _dt
 import json
+import os
 import shlex
 import subprocess
 import sys
@@ -59,18 +60,24 @@ def record_path(grid: Grid, cell: Cell) -> Path | None:
     return grid.records / cell.method / f"{cell.task}-r{cell.ratio:g}-s{cell.seed}.json"
 
 
-def _portable(grid: Grid, argv: list[str]) -> list[str] | None:
-    """``argv`` of a fresh run as [script relative to the grid's root, flags...], without the
-    launcher, ``--out DIR``, ``--overwrite`` or the grid's session flags; None if it is not one."""
-    i = next((k for k, a in enumerate(argv) if a.endswith(".py")), None)
-    if i is None or "--resume" in argv:
+def _portable(grid: Grid, cell: Cell, argv: list[str]) -> list[str] | None:
+    """``argv`` of a fresh run as [the method's entry (its script relative to the grid's folder, or
+    ``-m MODULE``), flags...], without the launcher, ``--out DIR``, ``--overwrite`` or the grid's
+    session flags; None if it is not one."""
+    from .cell import target_index
+
+    if "--resume" in argv:
         return None
-    script = Path(argv[i])
-    try:
-        script = script.resolve().relative_to(grid.root)
-    except ValueError:
-        pass
-    rest = list(argv[i + 1:])
+    m = grid.method(cell.method)
+    i = target_index(grid, cell, argv)
+    if i >= 0:
+        entry, rest = list(m.entry), list(argv[i + len(m.target):])
+    else:  # a command of another script (the method's changed since): that script, as the grid would name it
+        i = next((k for k, a in enumerate(argv) if a.endswith(".py") and k > 0), None)
+        if i is None:
+            return None
+        entry = [Path(os.path.relpath(Path(argv[i]).resolve(), grid.folder or grid.root)).as_posix()]
+        rest = list(argv[i + 1:])
     if "--out" in rest:
         k = rest.index("--out")
         del rest[k:k + 2]
@@ -78,14 +85,14 @@ def _portable(grid: Grid, argv: list[str]) -> list[str] | None:
     tail = list(grid.session_args)
     if tail and rest[-len(tail):] == tail:
         rest = rest[:-len(tail)]
-    return [script.as_posix(), *rest]
+    return [*entry, *rest]
 
 
 def cell_signature(grid: Grid, cell: Cell) -> list[str]:
     """The flags the grid gives ``cell`` now, in the portable form a record stores."""
     from .cell import cell_command
 
-    sig = _portable(grid, cell_command(grid, cell, "new"))
+    sig = _portable(grid, cell, cell_command(grid, cell, "new"))
     assert sig is not None
     return sig
 
@@ -98,7 +105,7 @@ def _ran_with(grid: Grid, cell: Cell) -> list[str]:
     for rec in attempt_records(grid, cell):
         cmd = rec.get("command")
         if cmd and rec.get("state_before") in ("new", "started"):
-            sig = _portable(grid, shlex.split(cmd))
+            sig = _portable(grid, cell, shlex.split(cmd))
             if sig is not None:
                 return sig
     return cell_signature(grid, cell)
@@ -183,14 +190,14 @@ def _resolved_for(grid: Grid) -> _Resolved:
 def _request(grid: Grid, cell: Cell, scratch: Path) -> dict[str, Any]:
     """The cell's fresh-run command as a request of ``_resolve``: its script and flags, with a
     throwaway ``--out`` (a script that ignores ``--print-config`` cannot touch the run folder)."""
-    from .cell import cell_command
+    from .cell import cell_command, target_index
 
-    script = str(grid.root / grid.method(cell.method).script)
+    m = grid.method(cell.method)
     cmd = cell_command(grid, cell, "new")
-    argv = cmd[cmd.index(script) + 1:]
+    argv = cmd[target_index(grid, cell, cmd) + len(m.target):]
     k = argv.index("--out")
     argv[k + 1] = str(scratch / cell.method / Path(argv[k + 1]).name)
-    return {"script": script, "argv": argv}
+    return {"module": m.module, "argv": argv} if m.module else {"script": m.script, "argv": argv}
 
 
 def resolve_configs(grid: Grid, cells: list[Cell]) -> dict[str, dict[str, Any]]:
@@ -307,7 +314,7 @@ def read_record(grid: Grid, cell: Cell) -> dict[str, Any] | None:
         return None
     now = _config_now(grid, cell)
     if "error" in now:
-        _say_once(grid, cell, f"[sweep] record of {cell.label()} cannot be checked ({grid.method(cell.method).script} "
+        _say_once(grid, cell, f"[sweep] record of {cell.label()} cannot be checked ({grid.method(cell.method).shown} "
                               f"--print-config: {now['error']}); the cell runs again")
         return None
     recorded = rec["results"].get("config")
