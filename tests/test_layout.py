@@ -215,3 +215,82 @@ def test_the_private_import_check_sees_code_blocks():
     found = [(m.group(1) or m.group(3), m.group(2)) for b in _CODE_BLOCK.findall(block) for m in _IMPORT_LINE.finditer(b)]
     assert [_private_parts(mod, [n.strip() for n in names.split(",")]) for mod, names in found] == [
         ["torchrl_lamo._utils.io"], ["torchrl_lamo.modules.actor._read_run"]]
+
+
+# ---------------------------------------------------------------------- no checkout paths
+# The library runs from an installed package: no string in its code names a path of a checkout's
+# examples folder (a grid or its method table names the scripts, docs/sweeps.md). Docstrings and
+# comments may say where a file lives in a checkout; code and messages may not rely on it.
+_CHECKOUT_PATH = re.compile(r"(?<![\w.-])examples/")
+
+
+def _docstrings(tree: ast.AST) -> set[int]:
+    ids = set()
+    for node in ast.walk(tree):
+        if isinstance(node, (ast.Module, ast.ClassDef, ast.FunctionDef, ast.AsyncFunctionDef)):
+            body = node.body
+            if body and isinstance(body[0], ast.Expr) and isinstance(body[0].value, ast.Constant):
+                ids.add(id(body[0].value))
+    return ids
+
+
+def _checkout_paths(source: str, where: str) -> list[str]:
+    tree = ast.parse(source)
+    docs = _docstrings(tree)
+    return [f"{where}:{node.lineno}: {node.value[:80]!r}" for node in ast.walk(tree)
+            if isinstance(node, ast.Constant) and isinstance(node.value, str) and id(node) not in docs
+            and _CHECKOUT_PATH.search(node.value)]
+
+
+def test_the_library_names_no_checkout_path():
+    found = [hit for _, path, _ in _modules() for hit in _checkout_paths(path.read_text(), str(path))]
+    assert not found, "strings naming a checkout's examples/ folder (name the script in a grid instead):\n" + \
+        "\n".join(found)
+
+
+def test_the_checkout_path_check_sees_strings_and_f_strings_but_not_docstrings():
+    src = ('"""Runs examples/offline_lamo.py."""\n'
+           'SCRIPTS = {"lamo": "examples/offline_lamo.py"}\n'
+           'def f(x):\n    """See examples/offline_bc.py."""\n    return f"python examples/{x}.py"\n'
+           'OK = "my_examples/x.py and torchrl_lamo.examples/"\n')
+    assert [h.split(":")[1] for h in _checkout_paths(src, "m")] == ["2", "5"]
+
+
+# ---------------------------------------------------------------------- size limits
+# No module over ~400 lines, no function over ~80, unless its docstring carries the reason: a
+# paragraph starting "Long because" (CONTRIBUTING.md, "Style").
+MAX_MODULE_LINES = 400
+MAX_FUNCTION_LINES = 80
+_REASON = re.compile(r"(?:^|\n)\s*Long because \S+(?: \S+){4,}")  # a sentence, not a bare tag
+
+
+def _oversized(source: str, where: str) -> list[str]:
+    tree = ast.parse(source)
+    out = []
+    n = len(source.splitlines())
+    if n > MAX_MODULE_LINES and not _REASON.search(ast.get_docstring(tree) or ""):
+        out.append(f"{where}: {n} lines (> {MAX_MODULE_LINES})")
+    for node in ast.walk(tree):
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+            length = node.end_lineno - node.lineno + 1
+            if length > MAX_FUNCTION_LINES and not _REASON.search(ast.get_docstring(node) or ""):
+                out.append(f"{where}:{node.lineno}: {node.name}() {length} lines (> {MAX_FUNCTION_LINES})")
+    return out
+
+
+def test_no_module_or_function_is_long_without_a_reason():
+    found = [hit for _, path, _ in _modules() for hit in _oversized(path.read_text(), str(path.relative_to(REPO)))]
+    assert not found, ("too long without a 'Long because ...' paragraph in the docstring: split it, or write "
+                       "why at its top:\n" + "\n".join(found))
+
+
+def test_the_size_check_sees_long_modules_and_functions_and_reads_their_reasons():
+    body = "".join(f"    x{i} = {i}\n" for i in range(MAX_FUNCTION_LINES))
+    long_fn = f"def f():\n{body}"
+    assert _oversized(long_fn, "m") == [f"m:1: f() {MAX_FUNCTION_LINES + 1} lines (> {MAX_FUNCTION_LINES})"]
+    reasoned = f'def f():\n    """Does one thing.\n\n    Long because the table below is one value.\n    """\n{body}'
+    assert _oversized(reasoned, "m") == []
+    assert _oversized(f'def f():\n    """Long because."""\n{body}', "m") != []  # a tag is not a reason
+    module = "".join(f"y{i} = {i}\n" for i in range(MAX_MODULE_LINES + 1))
+    assert _oversized(module, "m") == [f"m: {MAX_MODULE_LINES + 1} lines (> {MAX_MODULE_LINES})"]
+    assert _oversized('"""A module.\n\nLong because its table is one value, read whole."""\n' + module, "m") == []

@@ -1,7 +1,7 @@
 """Atari "medium" data: documented RAM-reading controllers, mixed with epsilon-random actions.
 
-(One file of ~440 lines on purpose: the RAM map below, the controllers that read it and the
-episodes they record are checked against each other, and read together.)
+Long because the RAM map below, the controllers that read it and the episodes they record are
+checked against each other, and read together (one file of ~440 lines on purpose).
 
 The paper's Atari data (d4rl-atari: slices of DQN replay) can no longer be downloaded, and a
 DQN or PPO agent does not reach a medium level in a few CPU hours here, so the behaviour

@@ -29,6 +29,11 @@ Reset seeds of every evaluation come from the seed plan,
 confirmation): disjoint streams. Every file is written atomically with
 :mod:`torchrl_lamo._utils.io`; an unreadable policy, card, checkpoint or replay buffer
 raises :class:`~torchrl_lamo.datasets.errors.DatasetCorruptError` naming the file.
+
+Long because one resumable SAC run is one object (``_SACRun``): its checkpoint holds every part it
+builds (networks, optimisers, temperature, replay buffer, RNG, log), so building, restoring,
+training and saving stay side by side; the snapshot export at the end is ~50 lines that could move
+to a file of its own.
 """
 from __future__ import annotations
 

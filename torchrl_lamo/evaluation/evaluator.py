@@ -33,6 +33,10 @@ done, ``break_when_all_done=True``). Scores are D4RL-normalised, in percent.
 ...                obs_loc=buffer.obs_loc, obs_scale=buffer.obs_scale)    # doctest: +SKIP
 >>> results = ev.evaluate(actor, round_index=0)                          # doctest: +SKIP
 >>> results[0]["normalized_score"]                                       # doctest: +SKIP
+
+Long because :class:`Evaluator` (~260 lines) keeps one round's env batch, its seeds, the per-target
+contexts and the result rows together: the rows record the exact seeds, caps and action rule the
+batch ran with, and splitting the class would pass all of that between files.
 """
 
 from __future__ import annotations

@@ -15,6 +15,10 @@ Two ways to hold the same network (same parameter names, same checkpoints):
 With ``LaMoConfig(stochastic=True)`` the network also has a log-std head and returns
 ``(loc, scale)``, the parameters of TorchRL's ``TanhNormal`` (Online Decision Transformer);
 :func:`make_probabilistic_actor` puts it in a ``ProbabilisticActor``.
+
+Long because the config, the network and its TensorDict wrapper share one parameter layout and one
+checkpoint format and are read together; the run-folder reader at the end (``read_run``, ~90 lines,
+what :meth:`LaMoActor.from_run` calls) is the part that could move out.
 """
 
 from __future__ import annotations
@@ -521,7 +525,7 @@ def _read_run(run_dir: Path) -> tuple[dict, dict[str, torch.Tensor]]:
     """The run's config (a dict) and its trainable weights; one-line errors that name the file."""
     if not run_dir.is_dir():
         raise FileNotFoundError(f"LaMoActor.from_run: {run_dir} is not a folder; pass the --out folder of a "
-                                "run of examples/offline_lamo.py.")
+                                "run of offline_lamo.py.")
     results, cfg = run_dir / "results.json", None
     algorithm = None
     if results.exists():
@@ -534,7 +538,7 @@ def _read_run(run_dir: Path) -> tuple[dict, dict[str, torch.Tensor]]:
         yaml_path = run_dir / "config.yaml"
         if not yaml_path.exists():
             raise FileNotFoundError(f"LaMoActor.from_run: {run_dir} has neither results.json nor config.yaml; pass "
-                                    "the --out folder of a run of examples/offline_lamo.py.")
+                                    "the --out folder of a run of offline_lamo.py.")
         import yaml
 
         try:
@@ -545,10 +549,10 @@ def _read_run(run_dir: Path) -> tuple[dict, dict[str, torch.Tensor]]:
         raise ValueError(f"LaMoActor.from_run: the config of {run_dir} is not a mapping.")
     if algorithm is not None and algorithm != "lamo":
         raise ValueError(f"LaMoActor.from_run: {run_dir} is a run of another script (algorithm {algorithm!r}); "
-                         "from_run rebuilds runs of examples/offline_lamo.py only.")
+                         "from_run rebuilds runs of offline_lamo.py only.")
     if algorithm is None and "backbone" not in cfg:
         raise ValueError(f"LaMoActor.from_run: {run_dir} is not a LaMo run (its config names no backbone); "
-                         "from_run rebuilds runs of examples/offline_lamo.py only.")
+                         "from_run rebuilds runs of offline_lamo.py only.")
     weights_path = run_dir / "checkpoint.safetensors"
     if not weights_path.exists():
         raise FileNotFoundError(f"LaMoActor.from_run: {weights_path} is missing (the run saved no checkpoint yet).")
@@ -590,4 +594,4 @@ def _config_from_run(run_dir: Path, cfg: dict, weights: dict[str, torch.Tensor])
             language_attn_dropout=bool(cfg.get("lm_attn_dropout", True)), **extra)
     except KeyError as err:
         raise ValueError(f"LaMoActor.from_run: {run_dir} does not hold a LaMo run's config and checkpoint "
-                         f"(no {err.args[0]!r}); from_run rebuilds runs of examples/offline_lamo.py only.") from None
+                         f"(no {err.args[0]!r}); from_run rebuilds runs of offline_lamo.py only.") from None

@@ -12,6 +12,11 @@ and exits 0 before any work (the sweep compares it with a cell's record, ``sweep
 :meth:`BaseConfig.validate` checks every range and combination before any data, model or env
 is built; :func:`cli` turns a :class:`UsageError` into one line on stderr and exit code 2
 (``--debug`` shows the traceback).
+
+Long because the parsing order above (defaults < preset < ``--config`` < flags, ``--resume``,
+``--print-config``) is one algorithm over one dataclass: :class:`BaseConfig` with its validation
+(~160 lines) and :func:`parse_config` read together; the RAM/GPU fit checks and the YAML helpers
+(~100 lines) could move to files of their own.
 """
 
 from __future__ import annotations

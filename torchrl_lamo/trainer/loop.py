@@ -14,6 +14,10 @@ Evaluations do not change the model, and the state before one is saved before it
 a signal during an evaluation stops it at once and the resumed run redoes it. A second signal
 stops at once without saving; the previous checkpoint stays valid. ``kill -9`` loses at most
 the steps since the last checkpoint (``checkpoint_every``).
+
+Long because :class:`OfflineTrainer` (~565 lines) owns checkpointing, signal handling, the
+evaluation schedule and logging in one class, all sharing its step counter and run folder; those
+four are the parts a split would take out into files of their own.
 """
 
 from __future__ import annotations

@@ -57,10 +57,10 @@ LOGS = "logs"
 _WRITE_TEST = ".write-test"
 _CONFIG_HEADER = "# torchrl_lamo run config"  # the first line config_to_yaml writes
 
-# The script of each ``OfflineSession`` algorithm, for the messages.
-ALGORITHM_SCRIPTS = {"lamo": "examples/offline_lamo.py", "torchrl-dt": "examples/offline_dt.py",
-                     "bc": "examples/offline_bc.py", "cql": "examples/offline_cql.py",
-                     "iql": "examples/offline_iql.py", "td3bc": "examples/offline_td3bc.py"}
+# The example script of each ``OfflineSession`` algorithm, by file name, for the messages: where
+# it lives (a checkout's examples folder, a copy of the user's) is not the library's to know.
+ALGORITHM_SCRIPTS = {"lamo": "offline_lamo.py", "torchrl-dt": "offline_dt.py", "bc": "offline_bc.py",
+                     "cql": "offline_cql.py", "iql": "offline_iql.py", "td3bc": "offline_td3bc.py"}
 
 
 class RunExistsError(UsageError, FileExistsError):
