@@ -2,7 +2,7 @@
 PYTHON ?= python
 PIP := $(PYTHON) -m pip
 
-.PHONY: install test quickstart demo bench
+.PHONY: install test quickstart demo bench docs
 
 install:
 	# The CPU torch wheel first: a plain "torch" requirement would pull GBs of CUDA wheels.
@@ -17,6 +17,10 @@ test: install
 # The main job: the cpu preset of the offline trainer (generates hopper-medium if missing).
 quickstart: install
 	$(PYTHON) examples/offline_lamo.py --preset cpu --out runs/quickstart --overwrite
+
+# The API reference from the docstrings (pdoc) into build/api/ (git ignores it): open build/api/index.html.
+docs: install
+	$(PYTHON) docs/build_api.py --out build/api
 
 bench: install
 	$(PYTHON) benchmarks/train_speed.py

@@ -33,8 +33,9 @@ setup(
     extras_require={
         # ray[tune] and submitit so that CI runs tests/test_sweep.py through every engine.
         # ... and ale-py + OpenCV (the atari extra) so that CI runs tests/test_atari.py, gymnasium-robotics test_kitchen.py.
+        # ... and pdoc (pure Python, no torch of its own) for `make docs` and tests/test_api_docs.py.
         "dev": ["pytest", "pytest-timeout", "tensorboard", "ray[tune]", "submitit", "ale-py>=0.9",
-                "opencv-python-headless", "gymnasium-robotics"],
+                "opencv-python-headless", "gymnasium-robotics", "pdoc"],
         # The Atari tasks (docs/atari.md): ale-py ships the ROMs; OpenCV does AtariPreprocessing's resize.
         "atari": ["ale-py>=0.9", "opencv-python-headless"],
         # python -m torchrl_lamo.sweep --engine ray / --engine submitit (docs/sweeps.md)
