@@ -174,7 +174,9 @@ def test_records_let_a_fresh_checkout_skip_finished_cells(local_summary, tmp_pat
     rec = json.loads(files[0].read_text())
     res = json.loads((out / "lamo" / "hopper-r1-s0" / "results.json").read_text())
     assert rec["results"] == {k: v for k, v in res.items() if k != "train_log"} and rec["seed"] == 0
-    assert rec["command"][0] == "examples/offline_lamo.py" and "--out" not in rec["command"]
+    # the method table's script, named relative to the grid file's folder (the same from any working folder)
+    assert rec["command"][0] == os.path.relpath(ROOT / "examples" / "offline_lamo.py", tmp_path)
+    assert "--out" not in rec["command"]
     assert "--threads" not in rec["command"]  # session flags do not change what a cell is
     mtimes = [f.stat().st_mtime_ns for f in files]
     main([str(path), "--out", str(out), "--collect"])
