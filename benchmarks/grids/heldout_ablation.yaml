@@ -19,6 +19,7 @@
 name: heldout_ablation
 out: runs/sweeps/heldout_ablation
 records: benchmarks/results/cells/heldout_ablation   # finished cells, committed (docs/sweeps.md)
+method_table: methods.yaml   # names -> scripts, relative to this folder
 preset: cpu
 tasks: [hopper, walker2d]
 ratios: [0.01]
