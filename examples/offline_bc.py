@@ -85,7 +85,7 @@ def main(argv=None) -> dict:
     from torchrl_lamo.trainer.optim import make_optimizer, warmup_constant
     from torchrl_lamo.trainer.session import OfflineSession
 
-    s = OfflineSession(cfg, "bc", "BC")
+    s = OfflineSession(cfg, "bc", "BC").start()
     data, device = s.data, s.device
 
     # ---- model: tanh(MLP(s)) as a TensorDict module the evaluator runs directly

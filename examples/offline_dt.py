@@ -87,7 +87,7 @@ def main(argv=None) -> dict:
     from torchrl_lamo.trainer.optim import warmup_constant
     from torchrl_lamo.trainer.session import OfflineSession
 
-    s = OfflineSession(cfg, "torchrl-dt", "TorchRL DT", out_prefix="dt", data_parallel=True)
+    s = OfflineSession(cfg, "torchrl-dt", "TorchRL DT", out_prefix="dt", data_parallel=True).start()
     data, device = s.data, s.device
 
     # ---- model: TorchRL's DTActor in a ProbabilisticActor with a TanhDelta head (as TorchRL's example)

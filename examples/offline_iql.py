@@ -112,7 +112,7 @@ def main(argv=None) -> dict:
     from torchrl_lamo.datasets.transitions import TransitionSampler, return_range_reward_scale
     from torchrl_lamo.trainer.session import OfflineSession
 
-    s = OfflineSession(cfg, "iql", "IQL")
+    s = OfflineSession(cfg, "iql", "IQL").start()
     data, device = s.data, s.device
     scale = return_range_reward_scale(data) if cfg.normalize_reward else 1.0
     transitions = TransitionSampler(data, cfg.batch_size, cfg.seed, dataset=s.dataset_info["resolved"],

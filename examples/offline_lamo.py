@@ -245,7 +245,7 @@ def main(argv=None) -> dict:
     from torchrl_lamo.trainer.session import OfflineSession
 
     s = OfflineSession(cfg, "lamo", f"LaMo ({cfg.ablation})" if cfg.ablation else "LaMo",
-                       out_prefix=f"lamo-{cfg.ablation}" if cfg.ablation else None, data_parallel=True)
+                       out_prefix=f"lamo-{cfg.ablation}" if cfg.ablation else None, data_parallel=True).start()
     data, device = s.data, s.device
 
     # ---- model: the LaMo actor on the LM backbone, and its loss

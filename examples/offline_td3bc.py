@@ -96,7 +96,7 @@ def main(argv=None) -> dict:
     from torchrl_lamo.datasets.transitions import TransitionSampler
     from torchrl_lamo.trainer.session import OfflineSession
 
-    s = OfflineSession(cfg, "td3bc", "TD3+BC")
+    s = OfflineSession(cfg, "td3bc", "TD3+BC").start()
     data, device = s.data, s.device
     transitions = TransitionSampler(data, cfg.batch_size, cfg.seed, dataset=s.dataset_info["resolved"], device=device)
     loss, policy, optimizer, scheduler, updater = build(cfg, data.obs_dim, data.act_dim, device)

@@ -202,12 +202,13 @@ def main(argv=None) -> dict:
 
     from torchrl_lamo import LaMoActor, LaMoInferenceWrapper, make_probabilistic_actor
     from torchrl_lamo.trainer.loop import GeneratorState
-    from torchrl_lamo.trainer.online import MaskedOnlineDTLoss, OnlineTrainer, TemperatureState, \
+    from torchrl_lamo.trainer.loop import StepOptions
+    from torchrl_lamo.trainer.online import MaskedOnlineDTLoss, OnlineSchedule, OnlineTrainer, TemperatureState, \
         TrajectoryReplayBuffer
     from torchrl_lamo.trainer.optim import make_optimizer, warmup_constant
     from torchrl_lamo.trainer.session import OfflineSession
 
-    s = OfflineSession(cfg, "online-lamo", "Online LaMo (ODT)", out_prefix="online-lamo")
+    s = OfflineSession(cfg, "online-lamo", "Online LaMo (ODT)", out_prefix="online-lamo").start()
     data, device, task = s.data, s.device, s.task
 
     # ---- the stochastic actor: from the run folder, or fresh for the offline phase here
@@ -251,8 +252,8 @@ def main(argv=None) -> dict:
     s._evaluator = evaluator  # closed by s.report()
     trainer: OnlineTrainer | None = None
 
-    def evaluate(_round_index):
-        return evaluator.evaluate(policy, round_index=trainer.eval_round(trainer.state.step))
+    def evaluate(round_index):  # the schedule's round: offline rounds, then 1 + the online round
+        return evaluator.evaluate(policy, round_index=round_index)
 
     def header():
         phases = _phases(trainer, off, env_steps_at, online, buffer, cfg, online_target, rollouts_total)
@@ -260,16 +261,18 @@ def main(argv=None) -> dict:
             phases["offline"].update(steps=init_info["run_steps"], run_score=init_info["run_score"])
         return s.header(params, {"init_from": init_info, **phases})
 
+    schedule = OnlineSchedule.from_config(cfg, offline_steps=off,
+                                          online_eval_steps=cfg.online_eval_every // cfg.frames_per_rollout * U)
+    checkpoint = s.checkpoint_contents({"buffer": buffer, "temperature": TemperatureState(loss.log_alpha, alpha_opt),
+                                        "online": online, "language_rng": GeneratorState(lang_gen)},
+                                       actor.trainable_state_dict, actor.load_trainable_state_dict)
     trainer = OnlineTrainer(
-        offline_steps=off, online_eval_steps=cfg.online_eval_every // cfg.frames_per_rollout * U,
         run=s.run, model=actor, optimizer=optimizer, scheduler=scheduler, evaluate=evaluate, header=header,
-        steps=cfg.steps, eval_every=cfg.eval_every, batch_size=cfg.batch_size, grad_clip=cfg.grad_clip,
-        checkpoint_every=cfg.checkpoint_every or cfg.eval_every, log_every=cfg.log_every, stop_after=cfg.stop_after,
-        logger=s.logger, dist=s.dist, run_path=s.run_path, autocast_dtype=s.autocast_dtype, device=device,
-        stateful={"sampler": data, "buffer": buffer, "temperature": TemperatureState(loss.log_alpha, alpha_opt),
-                  "online": online, "language_rng": GeneratorState(lang_gen)},
-        trainable_state=actor.trainable_state_dict, load_trainable_state=actor.load_trainable_state_dict,
-        resume=bool(cfg.resume), progress=cfg.progress, name=s.name)
+        schedule=schedule, options=StepOptions(batch_size=cfg.batch_size, grad_clip=cfg.grad_clip,
+                                               autocast_dtype=s.autocast_dtype, device=device),
+        checkpoint=checkpoint, logger=s.logger, dist=s.dist, run_path=s.run_path, progress=cfg.progress, name=s.name)
+    if cfg.resume:
+        trainer.resume()
 
     try:
         for step in trainer.steps():

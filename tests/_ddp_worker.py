@@ -23,7 +23,7 @@ def main(out: str, strategy: str = "ddp") -> None:
     from torchrl_lamo import LaMoActor, LaMoConfig, LaMoLoss
     from torchrl_lamo._utils.distributed import init_distributed
     from torchrl_lamo.evaluation import Evaluator
-    from torchrl_lamo.trainer.loop import OfflineTrainer
+    from torchrl_lamo.trainer.loop import CheckpointContents, OfflineTrainer, StepOptions, TrainSchedule
     from torchrl_lamo.trainer.optim import make_optimizer, warmup_constant
     from torchrl_lamo.trainer.run_dir import RunDir
 
@@ -72,9 +72,10 @@ def main(out: str, strategy: str = "ddp") -> None:
     run = RunDir(out) if dist.is_main else None
     trainer = OfflineTrainer(run=run, run_path=Path(out), model=actor, optimizer=optimizer, scheduler=scheduler,
                              evaluate=lambda r: evaluator.evaluate(actor, round_index=r), header=lambda: {},
-                             steps=3, eval_every=3, batch_size=B, log_every=1, progress=False, dist=dist,
-                             trainable_state=actor.trainable_state_dict,
-                             load_trainable_state=actor.load_trainable_state_dict)
+                             schedule=TrainSchedule(steps=3, eval_every=3, log_every=1),
+                             options=StepOptions(batch_size=B), progress=False, dist=dist,
+                             checkpoint=CheckpointContents(trainable_state=actor.trainable_state_dict,
+                                                           load_trainable_state=actor.load_trainable_state_dict))
     for _ in trainer.steps():
         trainer.update(loss(shard))
     results = trainer.finish()

@@ -130,18 +130,12 @@ def test_a_resume_on_another_world_size_records_which_steps_ran_on_how_many(data
 
 
 def test_one_process_run_is_one_segment_and_a_same_world_resume_extends_it():
-    from torchrl_lamo.trainer.loop import OfflineTrainer, TrainState
+    from torchrl_lamo.trainer.checkpointing import world_segments
 
-    t = OfflineTrainer.__new__(OfflineTrainer)
-    from torchrl_lamo._utils.distributed import DistInfo
-
-    t.dist, t.state, t._segment_start = DistInfo(), TrainState(step=7), 0
-    assert t._world_segments() == [{"from_step": 0, "to_step": 7, "world_size": 1}]
-    t.state = TrainState(step=9, world_segments=[{"from_step": 0, "to_step": 4, "world_size": 1}])
-    t._segment_start = 4
-    assert t._world_segments() == [{"from_step": 0, "to_step": 9, "world_size": 1}]
-    t.dist = DistInfo(rank=0, world_size=4)
-    assert t._world_segments()[-1] == {"from_step": 4, "to_step": 9, "world_size": 4}
+    assert world_segments([], 0, 7, 1) == [{"from_step": 0, "to_step": 7, "world_size": 1}]
+    saved = [{"from_step": 0, "to_step": 4, "world_size": 1}]
+    assert world_segments(saved, 4, 9, 1) == [{"from_step": 0, "to_step": 9, "world_size": 1}]
+    assert world_segments(saved, 4, 9, 4)[-1] == {"from_step": 4, "to_step": 9, "world_size": 4}
 
 
 # ---------------------------------------------------------------------------- 3. nodes without a shared disk

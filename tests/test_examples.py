@@ -16,7 +16,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 from _tiny_minari import load_example  # noqa: E402
 
 from torchrl_lamo.trainer.config import TrainingInterrupted, UsageError  # noqa: E402
-from torchrl_lamo.trainer.loop import OfflineTrainer  # noqa: E402
+from torchrl_lamo.trainer.loop import OfflineTrainer, StepOptions, TrainSchedule  # noqa: E402
 from torchrl_lamo.trainer.optim import make_optimizer, warmup_constant  # noqa: E402
 from torchrl_lamo.trainer.run_dir import RunDir, RunExistsError  # noqa: E402
 
@@ -170,9 +170,13 @@ def test_csv_and_tensorboard_loggers(data_root, lamo, tmp_path):
 
 def _toy_trainer(tmp_path, model, x, evaluate, resume=False, steps=10):
     opt = make_optimizer(model.parameters(), 1e-2, 0.0)
-    return OfflineTrainer(run=RunDir(tmp_path / "r", resume=resume), model=model, optimizer=opt,
-                          scheduler=warmup_constant(opt, 1), evaluate=evaluate, header=lambda: {"config": {}},
-                          steps=steps, eval_every=5, batch_size=8, progress=False, resume=resume)
+    trainer = OfflineTrainer(run=RunDir(tmp_path / "r", resume=resume), model=model, optimizer=opt,
+                             scheduler=warmup_constant(opt, 1), evaluate=evaluate, header=lambda: {"config": {}},
+                             schedule=TrainSchedule(steps=steps, eval_every=5), options=StepOptions(batch_size=8),
+                             progress=False)
+    if resume:
+        trainer.resume()
+    return trainer
 
 
 def test_sigint_inside_a_step_saves_that_step(tmp_path):

@@ -147,7 +147,7 @@ def test_finite_loss_explosion_is_flagged(data_env, tmp_path):
 def _trainer(tmp_path, evaluate, *, weight_decay=0.0, steps=2, extra=None, checkpoint_every=None):
     import torch
 
-    from torchrl_lamo.trainer.loop import OfflineTrainer
+    from torchrl_lamo.trainer.loop import OfflineTrainer, StepOptions, TrainSchedule
     from torchrl_lamo.trainer.run_dir import RunDir
 
     model = torch.nn.Linear(3, 1)
@@ -155,9 +155,10 @@ def _trainer(tmp_path, evaluate, *, weight_decay=0.0, steps=2, extra=None, check
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: 1.0)
     run = RunDir(tmp_path / "run")
     trainer = OfflineTrainer(run=run, model=model, optimizer=opt, scheduler=sched, evaluate=evaluate,
-                             header=lambda: {"config": {"name": "t"}}, steps=steps, eval_every=steps, batch_size=4,
-                             checkpoint_every=checkpoint_every, log_every=1, progress=False, name="t",
-                             extra_evaluate=extra)
+                             header=lambda: {"config": {"name": "t"}},
+                             schedule=TrainSchedule(steps=steps, eval_every=steps, checkpoint_every=checkpoint_every,
+                                                    log_every=1),
+                             options=StepOptions(batch_size=4), progress=False, name="t", extra_evaluate=extra)
     return trainer, model, run
 
 
@@ -343,11 +344,9 @@ def test_file_system_fails_mid_run(tmp_path, monkeypatch, code, reason):
 
 def test_write_error_names_the_reason(tmp_path):
     """errno -> reason and fix, for the codes no test above can produce as root."""
-    from torchrl_lamo.trainer.loop import OfflineTrainer
+    from torchrl_lamo.trainer.write_errors import write_error_text
 
-    t = OfflineTrainer.__new__(OfflineTrainer)
-    t.run_path, t._checkpoint_step = tmp_path, 7
     for code, reason in ((errno.EACCES, "permission denied"), (errno.EDQUOT, "disk quota exceeded")):
-        text = t._write_error_text(OSError(code, os.strerror(code), str(tmp_path / "results.json")))
+        text = write_error_text(OSError(code, os.strerror(code), str(tmp_path / "results.json")), tmp_path, 7)
         assert text.startswith(f"cannot write {tmp_path / 'results.json'}: {reason};"), text
         assert "pick another --out" in text and "the previous checkpoint (step 7) is kept" in text, text

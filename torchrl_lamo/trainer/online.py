@@ -11,12 +11,13 @@
   learned temperature, target entropy ``-act_dim``) averaged over the real steps only, as ODT's
   own code does (TorchRL's averages the padding in);
 * :func:`split_rollout`: a collector batch ``[N, T]`` cut into trajectories at its done flags;
-* :class:`OnlineTrainer`: :class:`~torchrl_lamo.trainer.loop.OfflineTrainer` with the online
-  script's evaluation schedule (end of the offline phase, then every so many online env steps).
+* :class:`OnlineSchedule`: the online script's evaluation schedule (end of the offline phase,
+  then every so many online env steps), which :class:`OnlineTrainer` runs.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import Any
 
@@ -24,9 +25,10 @@ import torch
 from tensordict import TensorDict
 
 from .loop import OfflineTrainer
+from .schedule import TrainSchedule
 
 __all__ = ["relabel_return_to_go", "TrajectoryReplayBuffer", "MaskedOnlineDTLoss", "split_rollout",
-           "OnlineTrainer", "TemperatureState", "TRAJECTORY_KEYS"]
+           "OnlineSchedule", "OnlineTrainer", "TemperatureState", "TRAJECTORY_KEYS"]
 
 # What a stored trajectory holds (length T each): normalised observations, actions, the
 # return-to-go (scaled by the data's return_scale) and the timestep.
@@ -235,19 +237,24 @@ class TemperatureState:
         self.optimizer.load_state_dict(sd["optimizer"])
 
 
-class OnlineTrainer(OfflineTrainer):
-    """:class:`OfflineTrainer` whose evaluations fall at the end of the offline phase (step
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class OnlineSchedule(TrainSchedule):
+    """:class:`TrainSchedule` whose evaluations fall at the end of the offline phase (step
     ``offline_steps``, step 0 when the policy comes from a run folder), every ``eval_every``
     offline steps before it, then every ``online_eval_steps`` optimiser steps of the online phase
     (a fixed number of online env steps) and at the last step."""
 
-    def __init__(self, *, offline_steps: int, online_eval_steps: int, **kwargs):
-        self.offline_steps, self.online_eval_steps = int(offline_steps), int(online_eval_steps)
-        super().__init__(**kwargs)
+    offline_steps: int
+    online_eval_steps: int
 
-    def _is_eval_step(self, step: int) -> bool:
+    def __post_init__(self):
+        super().__post_init__()
+        object.__setattr__(self, "offline_steps", int(self.offline_steps))
+        object.__setattr__(self, "online_eval_steps", int(self.online_eval_steps))
+
+    def is_eval_step(self, step: int) -> bool:
         off = self.offline_steps
-        if step == off or step == self.total_steps:
+        if step == off or step == self.steps:
             return True
         if step < off:
             return step > 0 and step % self.eval_every == 0
@@ -260,3 +267,10 @@ class OnlineTrainer(OfflineTrainer):
         if step <= off:
             return step // self.eval_every if step < off else off // self.eval_every + 1
         return off // self.eval_every + 1 + math.ceil((step - off) / self.online_eval_steps)
+
+
+class OnlineTrainer(OfflineTrainer):
+    """:class:`OfflineTrainer` on an :class:`OnlineSchedule` (its ``schedule``)."""
+
+    def eval_round(self, step: int) -> int:
+        return self.schedule.eval_round(step)

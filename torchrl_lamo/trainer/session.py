@@ -21,7 +21,10 @@ from ..evaluation import Evaluator, parse_targets
 from .config import BaseConfig, config_to_yaml
 from .data import load_offline_data, small_data_warning
 from .._utils.loggers import make_logger
+from .checkpointing import CheckpointContents
 from .loop import OfflineTrainer
+from .schedule import TrainSchedule
+from .step import StepOptions
 from .run_dir import RunDir
 
 __all__ = ["OfflineSession"]
@@ -30,24 +33,60 @@ __all__ = ["OfflineSession"]
 class OfflineSession:
     """Set up one run of an offline trainer (``algorithm`` names it in paths and results).
 
-    Attributes: ``cfg``, ``device``, ``autocast_dtype``, ``task``, ``targets``, ``run``
-    (the locked :class:`RunDir`), ``data`` (the :class:`LaMoReplayBuffer`), ``logger``.
+        s = OfflineSession(cfg, "bc", "BC").start()   # constructing it changes nothing global
+        ...
+        return s.report(trainer.finish())            # undoes what start() set
+
+    Attributes, once started: ``cfg``, ``device``, ``autocast_dtype``, ``task``, ``targets``,
+    ``run`` (the locked :class:`RunDir`), ``data`` (the :class:`LaMoReplayBuffer`), ``logger``.
     """
 
     def __init__(self, cfg: BaseConfig, algorithm: str, display_name: str, out_prefix: str | None = None,
                  data_parallel: bool = False):
-        self.t_start = time.perf_counter()
         self.cfg, self.algorithm, self.display_name = cfg, algorithm, display_name
+        self._out_prefix, self._data_parallel, self._distributed = out_prefix, bool(data_parallel), False
+        self._started = False
+
+    def start(self) -> OfflineSession:
+        """Set the run up: fill in ``cfg.dataset`` and ``cfg.out``, the device, the process group
+        under torchrun, torch's threads (``--threads``), the locked run folder, the data, then the
+        seed of the global RNG. Everything global a run changes happens here, not in the
+        constructor; :meth:`report` undoes it (threads, run folder, process group)."""
+        if self._started:
+            raise RuntimeError("OfflineSession.start() runs once per session.")
+        self._started = True
+        self.t_start = time.perf_counter()
+        self._configure()
+        self._threads_before = torch.get_num_threads()  # restored by report(): main() may run in-process
+        if self.cfg.threads:
+            torch.set_num_threads(self.cfg.threads)
+        self.task = get_task(self.cfg.env)
+        self.targets = parse_targets(self.cfg.targets, self.task)
+        # Only rank 0 owns (locks, writes) the run folder; the others learn its path, or its error.
+        self.run = self.dist.main_first(lambda: self._open_run_dir() if self.dist.is_main else None)
+        self.run_path = Path(self.cfg.out)
+        self._load_data()
+        # Seeded after the data: generating a missing dataset draws from the global RNG (the
+        # behaviour policy's init), and a run must not depend on whether its data existed.
+        torch.manual_seed(self.seed)
+        self._report_data()
+        self.name = f"{self._out_prefix or self.algorithm}-{self.cfg.env}"
+        self.logger = make_logger(self.cfg.logger, self.run.path, self.name) if self.dist.is_main else None
+        return self
+
+    def _configure(self) -> None:
+        """The config's derived values, the device and process group, and the checks that make a
+        wrong setup a one-line usage error before the run folder exists."""
+        cfg, display_name = self.cfg, self.display_name
         cfg.dataset = cfg.dataset or default_dataset(cfg.env)
-        cfg.out = cfg.resume or cfg.out or f"runs/{out_prefix or algorithm}-{cfg.env}-r{cfg.ratio:g}-s{cfg.seed}"
+        cfg.out = cfg.resume or cfg.out or f"runs/{self._out_prefix or self.algorithm}-{cfg.env}-r{cfg.ratio:g}-s{cfg.seed}"
         try:
             self.device = resolve_device(cfg.device)
         except (ValueError, RuntimeError) as err:
             raise UsageError(str(err).splitlines()[0]) from None
         # Under torchrun: join the process group; each rank on its own GPU (LOCAL_RANK).
         self.dist = init_distributed(self.device.type)
-        self._data_parallel, self._distributed = bool(data_parallel), False
-        if self.dist.enabled and not data_parallel:
+        if self.dist.enabled and not self._data_parallel:
             raise UsageError(f"{display_name} does not train data-parallel: run it without torchrun (one process; "
                              "docs/distributed.md lists the scripts that do).")
         if cfg.fsdp and not self.dist.enabled:
@@ -60,16 +99,11 @@ class OfflineSession:
         if not self.dist.is_main:
             cfg.progress = False  # one progress bar, rank 0's
         self.autocast_dtype = _resolve_precision(cfg.precision, self.device)
-        if cfg.compile:  # before the run folder exists: an unsupported setup is a one-line usage error
+        if cfg.compile:
             _check_compile(cfg, self.device)
-        self._threads_before = torch.get_num_threads()  # restored by report(): main() may run in-process
-        if cfg.threads:
-            torch.set_num_threads(cfg.threads)
-        self.task = get_task(cfg.env)
-        self.targets = parse_targets(cfg.targets, self.task)
-        # Only rank 0 owns (locks, writes) the run folder; the others learn its path, or its error.
-        self.run = self.dist.main_first(lambda: self._open_run_dir() if self.dist.is_main else None)
-        self.run_path = Path(cfg.out)
+
+    def _load_data(self) -> None:
+        cfg = self.cfg
         # On --resume, the data the run started on (pinned in its folder): another id or other content is refused.
         pinned = self.run.pinned_data() if self.run is not None and cfg.resume else None
         # Rank 0 first, then the first rank of each other node, then the rest: one rank per node
@@ -88,9 +122,8 @@ class OfflineSession:
         if self.dist.rank > 0:
             # Same kept trajectories on every rank (the subsampling uses cfg.seed), own segment stream.
             self.data.generator.manual_seed(self.seed)
-        # Seeded after the data: generating a missing dataset draws from the global RNG (the
-        # behaviour policy's init), and a run must not depend on whether its data existed.
-        torch.manual_seed(self.seed)
+
+    def _report_data(self) -> None:
         self.print(self.data)
         note = small_data_warning(self.data, self.task)
         if note:  # printed, and kept in results.json's dataset entry
@@ -98,8 +131,6 @@ class OfflineSession:
             self.dataset_info["warning"] = note
         if self.dataset_info.get("note"):  # a dataset accepted on its dimensions alone (no env id): kept too
             self.print(self.dataset_info["note"], file=sys.stderr)
-        self.name = f"{out_prefix or algorithm}-{cfg.env}"
-        self.logger = make_logger(cfg.logger, self.run.path, self.name) if self.dist.is_main else None
 
     def _open_run_dir(self) -> RunDir:
         cfg = self.cfg
@@ -158,8 +189,12 @@ class OfflineSession:
 
     def trainer(self, policy: torch.nn.Module, optimizer, scheduler, *, params: dict[str, int],
                 evaluator: Evaluator | None = None, stateful: dict[str, Any] | None = None,
-                extra_header: dict | None = None, **kwargs) -> OfflineTrainer:
-        """The :class:`OfflineTrainer` of this run (its evaluator runs ``policy``).
+                extra_header: dict | None = None, trainable_state=None, load_trainable_state=None,
+                extra_evaluate=None) -> OfflineTrainer:
+        """The :class:`OfflineTrainer` of this run (its evaluator runs ``policy``), resumed from
+        its checkpoint on ``--resume``. ``stateful``, ``trainable_state``, ``load_trainable_state``:
+        see :class:`~torchrl_lamo.trainer.checkpointing.CheckpointContents`; ``extra_evaluate``:
+        see :class:`OfflineTrainer`.
 
         With ``--compile`` the trainer compiles ``policy`` in place (see
         :mod:`torchrl_lamo._utils.compile`), so the loss and the evaluator run the compiled
@@ -170,17 +205,23 @@ class OfflineSession:
                                "building the optimiser and the trainer.")
         evaluator = evaluator or self.evaluator()
         self._evaluator = evaluator
-        return OfflineTrainer(
+        options = StepOptions.from_config(cfg, autocast_dtype=self.autocast_dtype, device=self.device)
+        trainer = OfflineTrainer(
             run=self.run, model=policy, optimizer=optimizer, scheduler=scheduler,
             evaluate=lambda round_index: evaluator.evaluate(policy, round_index=round_index),
-            header=lambda: self.header(params, extra_header or {}), steps=cfg.steps, eval_every=cfg.eval_every,
-            batch_size=cfg.batch_size, grad_clip=cfg.grad_clip, checkpoint_every=cfg.checkpoint_every,
-            log_every=cfg.log_every, stop_after=cfg.stop_after, logger=self.logger, dist=self.dist,
-            run_path=self.run_path,
-            autocast_dtype=self.autocast_dtype, device=self.device,
-            stateful={"sampler": self.data, **(stateful or {})}, resume=bool(cfg.resume), progress=cfg.progress,
-            name=self.name, **{"compile": cfg.compile, "compile_mode": cfg.compile_mode,
-                               "compile_backend": cfg.compile_backend, **kwargs})
+            header=lambda: self.header(params, extra_header or {}), schedule=TrainSchedule.from_config(cfg),
+            options=options, checkpoint=self.checkpoint_contents(stateful, trainable_state, load_trainable_state),
+            extra_evaluate=extra_evaluate, logger=self.logger, dist=self.dist, run_path=self.run_path,
+            progress=cfg.progress, name=self.name)
+        if cfg.resume:
+            trainer.resume()
+        return trainer
+
+    def checkpoint_contents(self, stateful: dict[str, Any] | None = None, trainable_state=None,
+                            load_trainable_state=None) -> CheckpointContents:
+        """What this run's checkpoint holds: the segment sampler's stream, then ``stateful``."""
+        return CheckpointContents(stateful={"sampler": self.data, **(stateful or {})},
+                                  trainable_state=trainable_state, load_trainable_state=load_trainable_state)
 
     def _fully_shard(self, module, actor):
         from ..modules.sharding import fully_shard_actor
