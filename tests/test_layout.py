@@ -164,6 +164,45 @@ def test_reading_never_imports_making():
     assert not bad, "\n".join(bad)
 
 
+TRAINER_PARTS = ("schedule", "step", "write_errors", "scalars", "signals", "divergence", "checkpointing")
+TRAINER_COMPOSERS = ("loop", "online", "session")
+# Calls that change process-wide state: a run makes them in OfflineSession.start(),
+# OfflineTrainer.resume() and steps(), never while an object is being constructed.
+GLOBAL_CALLS = ("manual_seed", "set_num_threads", "set_rng_state", "init_distributed", "signal", "seed")
+
+
+def test_trainer_parts_sit_below_the_trainer():
+    """Each one-job module of the trainer (schedule, step options, write errors, scalars,
+    signals, divergence, checkpointing) imports none of the modules that compose them."""
+    g = _import_graph()
+    bad = [f"trainer.{part} imports {imp}" for part in TRAINER_PARTS
+           for imp in g[f"torchrl_lamo.trainer.{part}"]
+           if imp.rsplit(".", 1)[-1] in TRAINER_COMPOSERS and imp.startswith("torchrl_lamo.trainer.")]
+    assert not bad, "\n".join(bad)
+
+
+def test_trainer_constructors_are_small_and_change_nothing_global():
+    bad = []
+    for path in sorted((ROOT / "trainer").glob("*.py")):
+        for cls in ast.walk(ast.parse(path.read_text())):
+            if not isinstance(cls, ast.ClassDef):
+                continue
+            for fn in cls.body:
+                if not (isinstance(fn, ast.FunctionDef) and fn.name == "__init__"):
+                    continue
+                a = fn.args
+                n = len(a.posonlyargs) + len(a.args) + len(a.kwonlyargs) - 1  # without self
+                if n > 15 or a.kwarg is not None:
+                    bad.append(f"{path.name}: {cls.name}.__init__ takes {n} arguments"
+                               + (" and **kwargs" if a.kwarg else "") + "; group them (a dataclass)")
+                for call in ast.walk(fn):
+                    f = call.func if isinstance(call, ast.Call) else None
+                    name = f.attr if isinstance(f, ast.Attribute) else f.id if isinstance(f, ast.Name) else None
+                    if name in GLOBAL_CALLS:
+                        bad.append(f"{path.name}: {cls.name}.__init__ calls {name}(): global state, not a constructor's")
+    assert not bad, "\n".join(bad)
+
+
 def test_every_part_has_a_package():
     for part in ORDER:
         assert (ROOT / part / "__init__.py").exists(), part
