@@ -252,7 +252,8 @@ def main(argv=None) -> dict:
 
     from torchrl_lamo import LaMoInferenceWrapper
     from torchrl_lamo.trainer.loop import GeneratorState
-    from torchrl_lamo.trainer.online import MaskedOnlineDTLoss, OnlineTrainer, TemperatureState, \
+    from torchrl_lamo.trainer.loop import StepOptions
+    from torchrl_lamo.trainer.online import MaskedOnlineDTLoss, OnlineSchedule, OnlineTrainer, TemperatureState, \
         TrajectoryReplayBuffer
     from torchrl_lamo.trainer.optim import make_optimizer, warmup_constant
     from torchrl_lamo.trainer.session import OfflineSession
@@ -260,7 +261,7 @@ def main(argv=None) -> dict:
     name = policy_name(cfg)
     algorithm, title = ("online-torchrl-odt", "TorchRL online DT") if name == "torchrl-odt" else \
         ("online-lamo", "Online LaMo (ODT)" if name == "lamo" else "Online LaMo w/o pre-training (ODT)")
-    s = OfflineSession(cfg, algorithm, title, out_prefix=f"online-{name}")
+    s = OfflineSession(cfg, algorithm, title, out_prefix=f"online-{name}").start()
     data, device, task = s.data, s.device, s.task
 
     # ---- the stochastic policy (a ProbabilisticActor writing "action_pred"): LaMo from the run
@@ -305,8 +306,8 @@ def main(argv=None) -> dict:
     s._evaluator = evaluator  # closed by s.report()
     trainer: OnlineTrainer | None = None
 
-    def evaluate(_round_index):
-        return evaluator.evaluate(policy, round_index=trainer.eval_round(trainer.state.step))
+    def evaluate(round_index):  # the schedule's round: offline rounds, then 1 + the online round
+        return evaluator.evaluate(policy, round_index=round_index)
 
     def header():
         phases = _phases(trainer, off, env_steps_at, online, buffer, cfg, online_target, rollouts_total)
@@ -314,17 +315,19 @@ def main(argv=None) -> dict:
             phases["offline"].update(steps=init_info["run_steps"], run_score=init_info["run_score"])
         return s.header(params, {"policy": name, "init_from": init_info, **phases})
 
+    schedule = OnlineSchedule.from_config(cfg, offline_steps=off,
+                                          online_eval_steps=cfg.online_eval_every // cfg.frames_per_rollout * U)
+    checkpoint = s.checkpoint_contents({"buffer": buffer, "temperature": TemperatureState(loss.log_alpha, alpha_opt),
+                                        "online": online, "language_rng": GeneratorState(lang_gen)},
+                                       getattr(model, "trainable_state_dict", None),
+                                       getattr(model, "load_trainable_state_dict", None))
     trainer = OnlineTrainer(
-        offline_steps=off, online_eval_steps=cfg.online_eval_every // cfg.frames_per_rollout * U,
         run=s.run, model=model, optimizer=optimizer, scheduler=scheduler, evaluate=evaluate, header=header,
-        steps=cfg.steps, eval_every=cfg.eval_every, batch_size=cfg.batch_size, grad_clip=cfg.grad_clip,
-        checkpoint_every=cfg.checkpoint_every or cfg.eval_every, log_every=cfg.log_every, stop_after=cfg.stop_after,
-        logger=s.logger, dist=s.dist, run_path=s.run_path, autocast_dtype=s.autocast_dtype, device=device,
-        stateful={"sampler": data, "buffer": buffer, "temperature": TemperatureState(loss.log_alpha, alpha_opt),
-                  "online": online, "language_rng": GeneratorState(lang_gen)},
-        trainable_state=getattr(model, "trainable_state_dict", None),
-        load_trainable_state=getattr(model, "load_trainable_state_dict", None),
-        resume=bool(cfg.resume), progress=cfg.progress, name=s.name)
+        schedule=schedule, options=StepOptions(batch_size=cfg.batch_size, grad_clip=cfg.grad_clip,
+                                               autocast_dtype=s.autocast_dtype, device=device),
+        checkpoint=checkpoint, logger=s.logger, dist=s.dist, run_path=s.run_path, progress=cfg.progress, name=s.name)
+    if cfg.resume:
+        trainer.resume()
 
     try:
         for step in trainer.steps():
