@@ -244,6 +244,8 @@ def test_non_finite_heldout_action_loss_is_flagged_not_hidden(tmp_path, capsys):
 
     from torchrl_lamo.trainer.loop import OfflineTrainer
     from torchrl_lamo.trainer.run_dir import RunDir
+    from torchrl_lamo.trainer.schedule import TrainSchedule
+    from torchrl_lamo.trainer.step import StepOptions
 
     model = nn.Linear(3, 1)
     opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
@@ -253,8 +255,9 @@ def test_non_finite_heldout_action_loss_is_flagged_not_hidden(tmp_path, capsys):
     run = RunDir(tmp_path / "run")
     trainer = OfflineTrainer(run=run, model=model, optimizer=opt,
                              scheduler=torch.optim.lr_scheduler.LambdaLR(opt, lambda s: 1.0),
-                             evaluate=lambda i: [dict(row)], header=lambda: {"config": {"name": "t"}}, steps=2,
-                             eval_every=2, batch_size=4, log_every=1, progress=False, name="t")
+                             evaluate=lambda i: [dict(row)], header=lambda: {"config": {"name": "t"}},
+                             schedule=TrainSchedule(steps=2, eval_every=2, log_every=1),
+                             options=StepOptions(batch_size=4), progress=False, name="t")
     for _ in trainer.steps():
         trainer.update({"loss_action": model(torch.ones(4, 3)).pow(2).mean()})
     assert trainer.finish()["finished"]
