@@ -318,3 +318,24 @@ def test_wrong_calls_on_a_run_folder_point_to_from_run(smoke_run, tmp_path):
     (tmp_path / "half" / "results.json").write_text(json.dumps(results))
     with pytest.raises(FileNotFoundError, match="checkpoint.safetensors"):
         LaMoActor.from_run(tmp_path / "half")
+
+
+def test_evaluation_takes_the_mean_action_even_inside_an_exploring_context():
+    """The evaluator's protocol is deterministic: a stochastic policy evaluated from inside
+    ``ExplorationType.RANDOM`` (where an online trainer's collector runs) gives the episodes it
+    gives outside any exploration context."""
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    from torchrl_lamo import make_probabilistic_actor
+    from torchrl_lamo.evaluation import Evaluator
+
+    policy = make_probabilistic_actor(LaMoActor(config(stochastic=True)))
+    ev = Evaluator("hopper", targets=[3600.0], episodes=2, context_len=4, max_episode_steps=20, seed=0)
+    try:
+        plain = ev.evaluate(policy)[0]["episodes"]
+        with set_exploration_type(ExplorationType.RANDOM):
+            exploring = ev.evaluate(policy)[0]["episodes"]
+    finally:
+        ev.close()
+    assert [e["return"] for e in exploring] == [e["return"] for e in plain]
+    assert [e["length"] for e in exploring] == [e["length"] for e in plain]

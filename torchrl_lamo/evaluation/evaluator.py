@@ -50,6 +50,7 @@ from functools import partial
 import gymnasium as gym
 import numpy as np
 import torch
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.envs import DoubleToFloat, DTypeCastTransform, GymWrapper, ParallelEnv, SerialEnv, TransformedEnv
 
 from ..modules.backbones.lora import merged_lora
@@ -307,7 +308,10 @@ class Evaluator:
         # recompile for the merged flag).
         merge = self.merge_lora and self.autocast_dtype is None and not self.compile
         try:
-            with torch.no_grad(), autocast, merged_lora(actor) if merge else contextlib.nullcontext(False) as merged:
+            # The protocol's action is the policy's mean/mode even when the caller explores (an online
+            # trainer evaluates from inside its collector's RANDOM exploration).
+            with torch.no_grad(), autocast, set_exploration_type(ExplorationType.DETERMINISTIC), \
+                    merged_lora(actor) if merge else contextlib.nullcontext(False) as merged:
                 self._lora_merged = bool(merged)
                 td = env.rollout(
                     self.max_episode_steps,
