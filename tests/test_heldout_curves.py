@@ -1,0 +1,76 @@
+"""benchmarks/heldout_curves.py on fabricated sweep records: the curves, the final-step values and
+the paired LaMo-minus-X comparisons against a direct computation."""
+
+import importlib.util
+import itertools
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def hc():
+    spec = importlib.util.spec_from_file_location("heldout_curves", ROOT / "benchmarks" / "heldout_curves.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    mod.BOOTSTRAP = dict(reps=500, level=0.95, seed=0)
+    return mod
+
+
+def _loss(method, task, seed, step):
+    base = {"lamo": 0.5, "dt-paper": 0.8, "lamo-no-pretrain": 0.6}[method] + (0.3 if task == "walker2d" else 0)
+    return base / (1 + step / 100) + 0.01 * seed + (0.02 * seed * seed if method == "dt-paper" else 0)
+
+
+def _record(method, task, seed, steps=(50, 100, 150)):
+    evals = [{"step": s, "target_return": t, "heldout_action_loss": _loss(method, task, seed, s)}
+             for s in steps for t in (1800.0, 3600.0)]  # two target rows per round, one loss
+    return {"method": method, "task": task, "seed": seed, "results": {"finished": True, "evals": evals}}
+
+
+def _exact_p(d):
+    obs = abs(np.mean(d))
+    flips = [abs(np.mean(np.array(s) * d)) for s in itertools.product((1, -1), repeat=len(d))]
+    return np.mean([f >= obs - 1e-12 for f in flips])
+
+
+def test_curves_finals_and_tests_match_a_direct_computation(hc, tmp_path):
+    recs = [_record(m, t, s) for m in ("lamo", "dt-paper", "lamo-no-pretrain") for t in ("hopper", "walker2d")
+            for s in (0, 1, 2)]
+    recs.append(_record("lamo", "hopper", 3, steps=(50, 100)))  # a seed that stopped early: not in the final step
+    recs[0]["results"]["evals"].append({"step": 200, "heldout_action_loss": None})  # a null round: left out
+    out = hc.summarise(hc.curves_from_records(recs))
+    hop = out["tasks"]["hopper"]
+    assert hop["methods"] == ["lamo", "lamo-no-pretrain", "dt-paper"]
+    c = hop["curves"]["lamo"]
+    assert c[100]["n"] == 4 and c[150]["n"] == 3
+    assert c[100]["value"] == pytest.approx(np.mean([_loss("lamo", "hopper", s, 100) for s in range(4)]))
+    lo = min(_loss("lamo", "hopper", s, 100) for s in range(4))
+    hi = max(_loss("lamo", "hopper", s, 100) for s in range(4))
+    assert lo - 1e-9 <= c[100]["low"] <= c[100]["value"] <= c[100]["high"] <= hi + 1e-9
+    fin = hop["final"]["lamo"]
+    assert fin["step"] == 100 and sorted(fin["by_seed"]) == [0, 1, 2, 3]  # the last step every seed logged
+    # lamo's final step (100) differs from the others' (150): no comparison on hopper
+    assert hop["comparisons"] == []
+    walk = out["tasks"]["walker2d"]
+    comps = {c["other"]: c for c in walk["comparisons"]}
+    ps = []
+    for other in ("lamo-no-pretrain", "dt-paper"):
+        d = np.array([_loss("lamo", "walker2d", s, 150) - _loss(other, "walker2d", s, 150) for s in range(3)])
+        assert comps[other]["diff"] == pytest.approx(d.mean())
+        assert comps[other]["p"] == pytest.approx(_exact_p(d))
+        assert comps[other]["p_min"] == pytest.approx(0.25)
+        assert d.min() - 1e-9 <= comps[other]["diff_low"] <= comps[other]["diff_high"] <= d.max() + 1e-9
+        ps.append(comps[other]["p"])
+    order = np.argsort(ps)  # Holm by hand over the family of two
+    adj = np.maximum.accumulate([min(1.0, (len(ps) - k) * ps[i]) for k, i in enumerate(order)])
+    for k, i in enumerate(order):
+        assert comps[("lamo-no-pretrain", "dt-paper")[i]]["p_holm"] == pytest.approx(adj[k])
+    hc.write_markdown(out, tmp_path / "h.md", "note")
+    hc.plot(out, tmp_path / "h.png", "t")
+    json.dumps(out, default=str)
+    assert "0.25" in (tmp_path / "h.md").read_text() and (tmp_path / "h.png").stat().st_size > 1000
