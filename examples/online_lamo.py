@@ -33,10 +33,8 @@ import os
 # Before torch loads OpenMP: idle OpenMP threads sleep instead of spinning (see offline_lamo.py).
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
-import json  # noqa: E402
 import math  # noqa: E402
 from dataclasses import dataclass, field  # noqa: E402
-from pathlib import Path  # noqa: E402
 from typing import Literal  # noqa: E402
 
 from torchrl_lamo.utils import cuda_present  # noqa: E402
@@ -113,16 +111,11 @@ class Config(BaseConfig):
                 raise UsageError(f"--{name.replace('_', '-')} {getattr(self, name)}: must be >= 1.")
         if self.offline_steps is None or int(self.offline_steps) < 0:
             raise UsageError(f"--offline-steps {self.offline_steps}: must be >= 0.")
-        f, n = int(self.frames_per_rollout), int(self.num_envs)
-        if f % n:
-            raise UsageError(f"--frames-per-rollout {f} does not split over --num-envs {n}; use a multiple of {n}.")
-        if int(self.online_env_steps) % f:
-            raise UsageError(f"--online-env-steps {self.online_env_steps}: a whole number of rollouts of "
-                             f"--frames-per-rollout {f} is collected; use a multiple of {f}.")
-        if int(self.online_eval_every) % f:
-            raise UsageError(f"--online-eval-every {self.online_eval_every}: evaluations fall between rollouts; "
-                             f"use a multiple of --frames-per-rollout {f}.")
-        derived = int(self.offline_steps) + int(self.online_env_steps) // f * int(self.updates_per_rollout)
+        from torchrl_lamo.trainer.online_rollouts import OnlinePlan
+
+        plan = OnlinePlan.from_config(self)
+        plan.check()  # whole rollouts, split over the envs; evaluations between them
+        derived = plan.total_steps
         if self.steps is not None and int(self.steps) != derived:
             raise UsageError(f"--steps {self.steps}: the total is derived here ({derived} = --offline-steps + "
                              "rollouts x --updates-per-rollout); set those instead and leave --steps out.")
@@ -148,8 +141,10 @@ class Config(BaseConfig):
                              "walker2d, halfcheetah, ...).")
         if self.policy == "torchrl-odt":
             self._check_odt()
-        if self.init_from:
-            self._check_init_from()
+        if self.init_from:  # a run of offline_lamo.py on this data; the config takes its dataset
+            from torchrl_lamo.trainer.init_from import check_offline_run
+
+            check_offline_run(self)
 
     def _check_odt(self) -> None:
         """TorchRL's ODT is its own model: LaMo's run folders, ablations and language term do not apply."""
@@ -175,41 +170,10 @@ class Config(BaseConfig):
             raise UsageError(f"--context-len {k}: 3 x K = {3 * k} tokens, but TorchRL's ODT has a learned table of "
                              f"{ODT_POSITIONS} positions; use --context-len {ODT_POSITIONS // 3} or less.")
 
-    def _check_init_from(self) -> None:
-        """The run folder is an offline LaMo run on this data (its actor's inputs were normalised
-        with this data's statistics: another dataset or ratio would feed it wrong observations)."""
-        path = Path(self.init_from)
-        results = path / "results.json"
-        if not path.is_dir() or not results.exists() or not (path / "checkpoint.safetensors").exists():
-            raise UsageError(f"--init-from {self.init_from}: not a finished or checkpointed run folder (needs "
-                             "results.json and checkpoint.safetensors); pass an --out folder of "
-                             "examples/offline_lamo.py.")
-        try:
-            res = json.loads(results.read_text())
-        except (OSError, ValueError) as err:
-            raise UsageError(f"--init-from {self.init_from}: {results} cannot be read ({err}).") from None
-        if res.get("algorithm") != "lamo":
-            raise UsageError(f"--init-from {self.init_from}: a run of {res.get('algorithm')!r}, not of "
-                             "examples/offline_lamo.py.")
-        run = res.get("config") or {}
-        for name in ("env", "ratio", "context_len"):
-            mine = getattr(self, name)
-            if run.get(name) != mine:
-                raise UsageError(f"--init-from {self.init_from}: that run has {name} {run.get(name)!r}, this one "
-                                 f"--{name.replace('_', '-')} {mine!r}; fine-tune on the data it was trained on "
-                                 f"(pass --{name.replace('_', '-')} {run.get(name)}).")
-        if (self.dataset or None) not in (None, run.get("dataset")):
-            raise UsageError(f"--init-from {self.init_from}: that run trained on --dataset {run.get('dataset')}, "
-                             f"not {self.dataset}.")
-        if run.get("seed") != self.seed:
-            raise UsageError(f"--init-from {self.init_from}: that run has seed {run.get('seed')} (its subsample of "
-                             f"the data), this one --seed {self.seed}; pass --seed {run.get('seed')}.")
-        self.dataset = run.get("dataset") or self.dataset
-        if run.get("generate_transitions") and not self.generate_transitions:
-            self.generate_transitions = run.get("generate_transitions")
 
-
-ODT_POSITIONS = 1024  # the GPT-2 n_positions of TorchRL's odt_config.yaml (learned, over the 3K tokens)
+# TorchRL's ODT's learned position table (its odt_config.yaml's n_positions, over 3 tokens a step): the
+# validation's bound on K and the model's size (importing the model's module would load torch).
+ODT_POSITIONS = 1024
 
 # The paper's ablation that has an online counterpart (offline_lamo.py's ABLATIONS["no-pretrain"]).
 ABLATIONS = {"no-pretrain": dict(pretrained=False)}
@@ -250,11 +214,14 @@ def main(argv=None) -> dict:
     from torchrl.collectors import Collector
     from torchrl.envs.utils import ExplorationType
 
-    from torchrl_lamo import LaMoInferenceWrapper
-    from torchrl_lamo.trainer.loop import GeneratorState
-    from torchrl_lamo.trainer.loop import StepOptions
+    from torchrl_lamo import LaMoActor, LaMoInferenceWrapper, make_probabilistic_actor, make_torchrl_odt_actor
+    from torchrl_lamo.modules.torchrl_odt import torchrl_odt_parameter_counts
+    from torchrl_lamo.trainer.init_from import stochastic_actor_from_run
+    from torchrl_lamo.trainer.loop import GeneratorState, StepOptions
     from torchrl_lamo.trainer.online import MaskedOnlineDTLoss, OnlineSchedule, OnlineTrainer, TemperatureState, \
         TrajectoryReplayBuffer
+    from torchrl_lamo.trainer.online_rollouts import OnlinePlan, OnlineState, collect_rollout, make_online_env, \
+        online_phases, online_return_target
     from torchrl_lamo.trainer.optim import make_optimizer, warmup_constant
     from torchrl_lamo.trainer.session import OfflineSession
 
@@ -263,11 +230,22 @@ def main(argv=None) -> dict:
         ("online-lamo", "Online LaMo (ODT)" if name == "lamo" else "Online LaMo w/o pre-training (ODT)")
     s = OfflineSession(cfg, algorithm, title, out_prefix=f"online-{name}").start()
     data, device, task = s.data, s.device, s.task
+    plan = OnlinePlan.from_config(cfg)
 
-    # ---- the stochastic policy (a ProbabilisticActor writing "action_pred"): LaMo from the run
-    # folder or fresh, or TorchRL's OnlineDTActor; everything below is the same for all of them
-    model, policy, params, init_info = (_odt_policy(cfg, data) if cfg.policy == "torchrl-odt"
-                                        else _lamo_policy(cfg, data, task))
+    # ---- the stochastic policy (a ProbabilisticActor writing "action_pred"): TorchRL's OnlineDTActor,
+    # or LaMo from the run folder or fresh; everything below is the same for all of them
+    init_info = None
+    if cfg.policy == "torchrl-odt":
+        policy = model = make_torchrl_odt_actor(
+            data.obs_dim, data.act_dim, n_embd=cfg.odt_n_embd, n_layer=cfg.odt_n_layer, n_head=cfg.odt_n_head,
+            n_inner=cfg.odt_n_inner, dropout=cfg.odt_dropout, n_positions=ODT_POSITIONS, seed=cfg.seed)
+        params = torchrl_odt_parameter_counts(model)
+    else:
+        if cfg.init_from:  # the run's weights, a fresh log-std head
+            model, init_info = stochastic_actor_from_run(cfg.init_from, data.obs_dim, data.act_dim)
+        else:
+            model = LaMoActor(_lamo_config(cfg, data, task))
+        policy, params = make_probabilistic_actor(model, low=-1.0, high=1.0), model.parameter_counts()
     model, policy = model.to(device), policy.to(device)
     s.print(f"policy {name}: params total {params['total']:,}, trainable {params['trainable']:,}")
     loss = MaskedOnlineDTLoss(policy, alpha_init=cfg.alpha_init, target_entropy=-float(data.act_dim))
@@ -282,61 +260,48 @@ def main(argv=None) -> dict:
     s.print(f"replay buffer: {kept} offline trajectories of {data.num_trajectories} (capacity {cfg.buffer_capacity})")
 
     # ---- exploration: a Collector over a SerialEnv, ODT's fixed online target
-    targets = s.targets
-    online_target = cfg.online_target if cfg.online_target is not None else 2.0 * max(targets)
+    online_target = online_return_target(s.targets, cfg.online_target)
     explorer = LaMoInferenceWrapper(policy, context_len=cfg.context_len, target_return=online_target,
                                     return_scale=data.return_scale, action_low=-1.0, action_high=1.0,
                                     obs_dim=data.obs_dim, act_dim=data.act_dim)
-    env = _online_env(task.env_id, cfg.num_envs, explorer, data, cfg.online_max_episode_steps or task.max_ep_len)
+    env = make_online_env(task.env_id, cfg.num_envs, explorer, data, cfg.online_max_episode_steps or task.max_ep_len)
     collector = Collector(env, explorer, frames_per_batch=cfg.frames_per_rollout, total_frames=-1,
                           reset_at_each_iter=True, exploration_type=ExplorationType.RANDOM,
                           auto_register_policy_transforms=False)  # the wrapper's env_transforms are all it needs
-    rollouts_total = cfg.online_env_steps // cfg.frames_per_rollout
-    online = _OnlineState()
+    online = OnlineState()
 
+    # ---- the trainer: ODT's schedule (end of the offline phase, then every so many env steps)
     optimizer = make_optimizer(model.parameters(), cfg.lr, cfg.weight_decay, cfg.adam_eps)
     scheduler = warmup_constant(optimizer, cfg.warmup_steps)
-    off = cfg.offline_steps
-    U = cfg.updates_per_rollout
-
-    def env_steps_at(step: int) -> int:
-        return min(max(0, math.ceil((step - off) / U)), rollouts_total) * cfg.frames_per_rollout
-
     evaluator = s.evaluator(context_len=cfg.eval_context_len)
-    s._evaluator = evaluator  # closed by s.report()
     trainer: OnlineTrainer | None = None
 
-    def evaluate(round_index):  # the schedule's round: offline rounds, then 1 + the online round
-        return evaluator.evaluate(policy, round_index=round_index)
-
     def header():
-        phases = _phases(trainer, off, env_steps_at, online, buffer, cfg, online_target, rollouts_total)
-        if init_info is not None:  # the offline phase is the run folder's training
-            phases["offline"].update(steps=init_info["run_steps"], run_score=init_info["run_score"])
+        evals = trainer.state.evals if trainer is not None else []
+        phases = online_phases(evals, plan, online, buffer, target_return=online_target, init_info=init_info)
         return s.header(params, {"policy": name, "init_from": init_info, **phases})
 
-    schedule = OnlineSchedule.from_config(cfg, offline_steps=off,
-                                          online_eval_steps=cfg.online_eval_every // cfg.frames_per_rollout * U)
+    schedule = OnlineSchedule.from_config(cfg, offline_steps=plan.offline_steps,
+                                          online_eval_steps=plan.online_eval_steps)
     checkpoint = s.checkpoint_contents({"buffer": buffer, "temperature": TemperatureState(loss.log_alpha, alpha_opt),
                                         "online": online, "language_rng": GeneratorState(lang_gen)},
                                        getattr(model, "trainable_state_dict", None),
                                        getattr(model, "load_trainable_state_dict", None))
     trainer = OnlineTrainer(
-        run=s.run, model=model, optimizer=optimizer, scheduler=scheduler, evaluate=evaluate, header=header,
-        schedule=schedule, options=StepOptions(batch_size=cfg.batch_size, grad_clip=cfg.grad_clip,
-                                               autocast_dtype=s.autocast_dtype, device=device),
+        run=s.run, model=model, optimizer=optimizer, scheduler=scheduler, header=header, schedule=schedule,
+        evaluate=lambda round_index: evaluator.evaluate(policy, round_index=round_index),
+        options=StepOptions(batch_size=cfg.batch_size, grad_clip=cfg.grad_clip,
+                            autocast_dtype=s.autocast_dtype, device=device),
         checkpoint=checkpoint, logger=s.logger, dist=s.dist, run_path=s.run_path, progress=cfg.progress, name=s.name)
     if cfg.resume:
         trainer.resume()
 
     try:
         for step in trainer.steps():
-            if step >= off:
-                r = (step - off) // U
-                if (step - off) % U == 0:
-                    if online.rollouts != r:
-                        raise RuntimeError(f"rollout {r} expected at step {step}, the state has {online.rollouts}.")
-                    _collect(collector, env, model, buffer, online, cfg, r)
+            if step >= plan.offline_steps:  # online phase: a rollout before each updates_per_rollout updates
+                rollout = plan.rollout_at(step)
+                if rollout is not None:
+                    collect_rollout(collector, env, model, buffer, online, seed=cfg.seed, rollout=rollout)
                 batch = buffer.sample().to(device)
             else:  # offline phase: ODT's pre-training on the offline segments
                 batch = data.sample().to(device)
@@ -356,170 +321,25 @@ def main(argv=None) -> dict:
     return s.report(trainer.finish())
 
 
-class _OnlineState:
-    """Counters of the online phase, checkpointed with the run."""
-
-    def __init__(self):
-        self.rollouts, self.env_steps, self.collect_time_s = 0, 0, 0.0
-        self.episode_returns: list[float] = []  # finished exploration episodes, in order
-        self.rollout_log: list[dict] = []
-
-    def state_dict(self) -> dict:
-        return {"rollouts": self.rollouts, "env_steps": self.env_steps, "collect_time_s": self.collect_time_s,
-                "episode_returns": list(self.episode_returns), "rollout_log_json": json.dumps(self.rollout_log)}
-
-    def load_state_dict(self, sd: dict) -> None:
-        self.rollouts, self.env_steps = int(sd["rollouts"]), int(sd["env_steps"])
-        self.collect_time_s = float(sd["collect_time_s"])
-        self.episode_returns = [float(x) for x in sd["episode_returns"]]
-        self.rollout_log = json.loads(sd["rollout_log_json"])
-
-
-def _rollout_seed(seed: int, rollout: int) -> int:
-    # Disjoint from the evaluation episodes' seeds (1e6 x (seed + 1) + ...): 5e8 + ...
-    return 500_000_000 + 1_000_000 * int(seed) + 1000 * int(rollout)
-
-
-def _collect(collector, env, actor, buffer, online, cfg, r: int) -> None:
-    """Rollout ``r``: the envs seeded from (seed, r) and reset, ``frames_per_rollout`` env steps of
-    the exploring policy, every trajectory into the buffer. Nothing crosses a rollout boundary but
-    the weights and the RNG states, so a checkpoint between rollouts resumes exactly."""
-    import time
-
-    import torch
-
-    from torchrl_lamo.trainer.online import split_rollout
-
-    t0 = time.perf_counter()
-    env.set_seed(_rollout_seed(cfg.seed, r))
-    was_training = actor.training
-    actor.eval()  # no dropout while acting (ODT acts in eval mode)
-    try:
-        with torch.no_grad():
-            batch = next(collector.iterator())
-    finally:
-        actor.train(was_training)
-    pieces = split_rollout(batch.cpu())
-    finished = []
-    for p in pieces:
-        buffer.add_online(p["observation"], p["action"], p["reward"], p["timestep"])
-        if p["done"]:
-            finished.append(float(p["reward"].double().sum()))
-    dt = time.perf_counter() - t0
-    online.rollouts += 1
-    online.env_steps += int(batch.numel())
-    online.collect_time_s += dt
-    online.episode_returns.extend(finished)
-    online.rollout_log.append({"rollout": r, "env_steps": online.env_steps, "trajectories": len(pieces),
-                               "finished_episodes": len(finished),
-                               "mean_finished_return": sum(finished) / len(finished) if finished else None,
-                               "wall_s": dt})
-
-
-def _online_env(env_id: str, n: int, policy, data, max_steps: int):
-    from functools import partial
-
-    from torchrl.envs import SerialEnv, TransformedEnv
-
-    base = SerialEnv(n, [partial(_sub_env, env_id)] * n)
-    return TransformedEnv(base, policy.env_transforms(obs_loc=data.obs_loc, obs_scale=data.obs_scale,
-                                                      max_steps=max_steps, double_to_float=False))
-
-
-def _sub_env(env_id: str):
-    from torchrl.envs import DoubleToFloat, GymWrapper, TransformedEnv
-
-    from torchrl_lamo.envs.atari import make_gym_env
-
-    return TransformedEnv(GymWrapper(make_gym_env(env_id)), DoubleToFloat())
-
-
 def policy_name(cfg: Config) -> str:
     """What runs, for the record: ``torchrl-odt``, ``lamo`` (the LM's pre-trained weights loaded) or
     ``lamo-no-pretrain`` (a random-init LM); with ``--init-from``, the run folder's actor decides."""
     if cfg.policy == "torchrl-odt":
         return "torchrl-odt"
-    pretrained = cfg.pretrained
-    if cfg.init_from:
-        try:
-            pretrained = json.loads((Path(cfg.init_from) / "results.json").read_text())["config"]["pretrained"]
-        except (OSError, ValueError, KeyError, TypeError) as err:
-            raise UsageError(f"--init-from {cfg.init_from}: its results.json does not say whether the LM was "
-                             f"pre-trained ({err!r}).") from None
+    from torchrl_lamo.trainer.init_from import run_pretrained
+
+    pretrained = run_pretrained(cfg.init_from) if cfg.init_from else cfg.pretrained
     return "lamo" if pretrained else "lamo-no-pretrain"
 
 
-def _odt_policy(cfg: Config, data):
-    """TorchRL's online DT as its ``online_dt.py`` builds it (``make_odt_model``): ``OnlineDTActor``
-    (a GPT-2 of its own, random init, learned positions, no timestep embedding or attention mask)
-    in a ``TensorDictModule`` writing ``loc``/``scale``, in a ``ProbabilisticActor`` with a
-    ``TanhNormal`` (``tanh_loc=False``, ``upscale=5``) on [-1, 1]. Its weights are drawn from
-    ``--seed`` (apart from the global stream, as LaMo's from ``LaMoConfig.seed``)."""
-    import torch
-    from tensordict.nn import TensorDictModule
-    from torchrl.modules import OnlineDTActor, ProbabilisticActor, TanhNormal
+def _lamo_config(cfg: Config, data, task):
+    """A fresh stochastic LaMo actor's config, from the model flags."""
+    from torchrl_lamo import LaMoConfig
 
-    transformer = dict(n_embd=cfg.odt_n_embd, n_layer=cfg.odt_n_layer, n_head=cfg.odt_n_head,
-                       n_inner=cfg.odt_n_inner, activation="relu", n_positions=ODT_POSITIONS,
-                       resid_pdrop=cfg.odt_dropout, attn_pdrop=cfg.odt_dropout)
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(cfg.seed)
-        net = OnlineDTActor(state_dim=data.obs_dim, action_dim=data.act_dim, transformer_config=transformer)
-    module = TensorDictModule(net, in_keys=["observation", "action", "return_to_go"], out_keys=["loc", "scale"])
-    policy = ProbabilisticActor(module, in_keys=["loc", "scale"], out_keys=["action_pred"],
-                                distribution_class=TanhNormal,
-                                distribution_kwargs={"low": -1.0, "high": 1.0, "tanh_loc": False, "upscale": 5.0},
-                                cache_dist=False, return_log_prob=False)
-    n = sum(p.numel() for p in net.parameters())
-    n_gpt = sum(p.numel() for p in net.transformer.transformer.parameters())
-    params = {"total": n, "trainable": n, "backbone_trainable": n_gpt, "backbone_total": n_gpt}
-    return policy, policy, params, None
-
-
-def _lamo_policy(cfg: Config, data, task):
-    """The stochastic LaMo actor (:func:`_stochastic_actor`) in its ``ProbabilisticActor``."""
-    from torchrl_lamo import make_probabilistic_actor
-
-    actor, init_info = _stochastic_actor(cfg, data, task)
-    return actor, make_probabilistic_actor(actor, low=-1.0, high=1.0), actor.parameter_counts(), init_info
-
-
-def _stochastic_actor(cfg: Config, data, task):
-    """A stochastic LaMo actor: the run folder's weights with a fresh log-std head (``--init-from``),
-    or a fresh one on the model flags."""
-    import dataclasses
-
-    from torchrl_lamo import LaMoActor, LaMoConfig
-    from torchrl_lamo.modules.actor import read_run
-
-    if cfg.init_from:
-        try:
-            run_config, weights = read_run(cfg.init_from)
-            lcfg = dataclasses.replace(run_config, stochastic=True)
-        except (OSError, ValueError) as err:
-            raise UsageError(f"--init-from {cfg.init_from}: {err}") from None
-        if (lcfg.obs_dim, lcfg.act_dim) != (data.obs_dim, data.act_dim):
-            raise UsageError(f"--init-from {cfg.init_from}: its actor has obs/act dims {lcfg.obs_dim}/{lcfg.act_dim}, "
-                             f"the data {data.obs_dim}/{data.act_dim}.")
-        actor = LaMoActor(lcfg)
-        missing, unexpected = actor.load_state_dict(weights, strict=False)
-        trainable = {n for n, p in actor.named_parameters() if p.requires_grad}
-        new = sorted(n for n in trainable - set(weights))
-        if unexpected or any(not n.startswith("action_log_std.") for n in new):
-            raise UsageError(f"--init-from {cfg.init_from}: its checkpoint does not fit a LaMo actor of its own "
-                             f"config (unexpected {sorted(unexpected)[:3]}, missing {new[:3]}).")
-        try:
-            run_res = json.loads((Path(cfg.init_from) / "results.json").read_text())
-        except (OSError, ValueError):
-            run_res = {}
-        info = {"run": str(Path(cfg.init_from).resolve()), "run_steps": (run_res.get("train") or {}).get("steps"),
-                "run_score": run_res.get("score"), "actor_config": lcfg.to_dict(), "new_parameters": new}
-        return actor, info
-    lcfg = LaMoConfig(obs_dim=data.obs_dim, act_dim=data.act_dim, backbone=cfg.backbone, pretrained=cfg.pretrained,
+    return LaMoConfig(obs_dim=data.obs_dim, act_dim=data.act_dim, backbone=cfg.backbone, pretrained=cfg.pretrained,
                       n_layers=cfg.n_layers, finetune=cfg.finetune, lora_rank=cfg.lora_rank, lora_alpha=cfg.lora_alpha,
                       lora_dropout=cfg.lora_dropout, mlp_embedding=cfg.mlp_embedding, max_ep_len=task.max_ep_len,
                       seed=cfg.seed, stochastic=True)
-    return LaMoActor(lcfg), None
 
 
 def _language_corpus(cfg: Config):
@@ -533,42 +353,6 @@ def _language_corpus(cfg: Config):
     except ValueError as err:
         raise UsageError(f"--lm-weight {cfg.lm_weight} needs the backbone's tokenizer: {err}") from None
     return LanguageCorpus(tokenizer, source=cfg.lm_source, block_len=cfg.lm_block_len)
-
-
-def _phases(trainer, off, env_steps_at, online, buffer, cfg, online_target, rollouts_total) -> dict:
-    """results.json's ``offline`` and ``online`` sections from the evaluation rows."""
-    evals = trainer.state.evals if trainer is not None else []
-    by_step: dict[int, list] = {}
-    for e in evals:
-        by_step.setdefault(e["step"], []).append(e)
-
-    def summary(rows):
-        best = max(rows, key=lambda r: r["normalized_score"])
-        return {"score": best["normalized_score"], "best_target": best["target_return"],
-                "mean_return": best["mean_return"],
-                "per_target": {f"{r['target_return']:g}": r["normalized_score"] for r in rows}}
-
-    offline = {"steps": off, "source": "init-from" if cfg.init_from else ("trained here" if off else "none"),
-               "score": None}
-    if off in by_step:
-        offline.update(summary(by_step[off]))
-    curve = [{"step": st, "online_env_steps": env_steps_at(st), **summary(rows)}
-             for st, rows in sorted(by_step.items()) if st >= off]
-    coll = online.collect_time_s
-    return {
-        "offline": offline,
-        "online": {
-            "env_steps": online.env_steps, "total_env_steps": cfg.online_env_steps, "rollouts": online.rollouts,
-            "total_rollouts": rollouts_total, "num_envs": cfg.num_envs, "frames_per_rollout": cfg.frames_per_rollout,
-            "updates_per_rollout": cfg.updates_per_rollout, "target_return": online_target,
-            "env_steps_per_s": online.env_steps / coll if coll > 0 else None, "collect_time_s": coll,
-            "buffer_trajectories": len(buffer), "online_trajectories_added": buffer.online_added,
-            "episode_returns": online.episode_returns, "scores": curve,
-            "final_score": curve[-1]["score"] if curve and curve[-1]["online_env_steps"] == cfg.online_env_steps
-            else None,
-            "rollout_log": online.rollout_log,
-        },
-    }
 
 
 if __name__ == "__main__":

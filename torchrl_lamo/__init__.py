@@ -37,6 +37,7 @@ _EXPORTS = {
     "OFFLINE_BACKBONES": "modules.backbones",
     "SMOLLM2_NAME": "modules.backbones",
     "LaMoLoss": "objectives.lamo_loss",
+    "make_torchrl_odt_actor": "modules.torchrl_odt",
 }
 
 __all__ = list(_EXPORTS)

@@ -1,4 +1,5 @@
-"""The model side of LaMo: LM backbones (loading, LoRA), the actor, and its env-stepping wrapper."""
+"""The model side of LaMo: LM backbones (loading, LoRA), the actor, and its env-stepping wrapper;
+TorchRL's own online DT as the online baseline (``torchrl_odt``)."""
 
 from .actor import (
     LaMoActor,
@@ -19,8 +20,9 @@ from .backbones import (
     smollm2_gguf_path,
 )
 from .inference import LaMoInferenceWrapper
+from .torchrl_odt import ODT_POSITIONS, make_torchrl_odt_actor, torchrl_odt_parameter_counts
 
 __all__ = ["LaMoActor", "LaMoConfig", "LaMoNetwork", "make_probabilistic_actor", "find_lamo_network", "MLPActionHead",
            "ResidualMLPEmbedding", "OFFLINE_BACKBONES", "SMOLLM2_NAME",
            "BackboneConfig", "LanguageBackbone", "load_backbone", "load_tokenizer", "smollm2_gguf_path",
-           "LaMoInferenceWrapper"]
+           "LaMoInferenceWrapper", "ODT_POSITIONS", "make_torchrl_odt_actor", "torchrl_odt_parameter_counts"]

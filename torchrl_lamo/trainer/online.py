@@ -10,7 +10,8 @@
 * :class:`MaskedOnlineDTLoss`: TorchRL's ``OnlineDTLoss`` (log-likelihood, entropy bonus with a
   learned temperature, target entropy ``-act_dim``) averaged over the real steps only, as ODT's
   own code does (TorchRL's averages the padding in);
-* :func:`split_rollout`: a collector batch ``[N, T]`` cut into trajectories at its done flags;
+* :func:`split_rollout` (in :mod:`.online_rollouts`, with the rest of the collection step): a
+  collector batch ``[N, T]`` cut into trajectories at its done flags;
 * :class:`OnlineSchedule`: the online script's evaluation schedule (end of the offline phase,
   then every so many online env steps), which :class:`OnlineTrainer` runs.
 """
@@ -25,6 +26,7 @@ import torch
 from tensordict import TensorDict
 
 from .loop import OfflineTrainer
+from .online_rollouts import split_rollout
 from .schedule import TrainSchedule
 
 __all__ = ["relabel_return_to_go", "TrajectoryReplayBuffer", "MaskedOnlineDTLoss", "split_rollout",
@@ -155,33 +157,6 @@ class TrajectoryReplayBuffer:
         self.generator.set_state(sd["generator"])
         self.online_added = int(sd["online_added"])
         self.online_returns = [float(x) for x in sd["online_returns"]]
-
-
-def split_rollout(batch: TensorDict, observation_key: str = "observation", timestep_key: str = "step_count"
-                  ) -> list[dict[str, torch.Tensor]]:
-    """A collector batch ``[N, T]`` (or ``[T]``) cut into its trajectories, env by env, at the
-    ``("next", "done")`` flags: ``[{observation, action, reward, timestep, done}]``. The last piece
-    of each env is kept even when its episode goes on past the batch (``done`` False: a
-    collector that resets at each batch cuts it there, as a time limit would)."""
-    if batch.batch_dims == 1:
-        batch = batch.unsqueeze(0)
-    batch = batch.reshape(-1, batch.shape[-1])
-    done = batch.get(("next", "done")).reshape(batch.shape)
-    out = []
-    for i in range(batch.shape[0]):
-        d = done[i].nonzero().reshape(-1).tolist()
-        bounds, s = [], 0
-        for e in d:
-            bounds.append((s, e + 1, True))
-            s = e + 1
-        if s < batch.shape[1]:
-            bounds.append((s, batch.shape[1], False))
-        row = batch[i]
-        for a, b, ended in bounds:
-            out.append({"observation": row.get(observation_key)[a:b], "action": row.get("action")[a:b],
-                        "reward": row.get(("next", "reward"))[a:b].reshape(-1),
-                        "timestep": row.get(timestep_key)[a:b].reshape(-1), "done": ended})
-    return out
 
 
 class MaskedOnlineDTLoss(torch.nn.Module):

@@ -178,16 +178,19 @@ class OfflineSession:
         return DistributedDataParallel(module, device_ids=ids, static_graph=True, **no_sync)
 
     def evaluator(self, context_len: int | None = None) -> Evaluator:
+        """The run's evaluator (the config's evaluation protocol); :meth:`report` closes it."""
         cfg = self.cfg
-        return Evaluator(self.task, targets=self.targets, episodes=cfg.eval_episodes,
-                         context_len=cfg.context_len if context_len is None else context_len,
-                         obs_loc=self.data.obs_loc, obs_scale=self.data.obs_scale,
-                         return_scale=self.data.return_scale, max_episode_steps=cfg.eval_max_steps, seed=cfg.seed,
-                         eval_action=getattr(cfg, "eval_action", "sample"),  # LaMo's Config has it (Atari protocol)
-                         device=self.device, autocast_dtype=self.autocast_dtype, workers=cfg.eval_workers,
-                         # FSDP: every forward is a collective, so every rank runs every episode
-                         rank=0 if cfg.fsdp else self.dist.rank, world_size=1 if cfg.fsdp else self.dist.world_size,
-                         compile=cfg.compile, compile_mode=cfg.compile_mode, compile_backend=cfg.compile_backend)
+        ev = Evaluator(self.task, targets=self.targets, episodes=cfg.eval_episodes,
+                       context_len=cfg.context_len if context_len is None else context_len,
+                       obs_loc=self.data.obs_loc, obs_scale=self.data.obs_scale,
+                       return_scale=self.data.return_scale, max_episode_steps=cfg.eval_max_steps, seed=cfg.seed,
+                       eval_action=getattr(cfg, "eval_action", "sample"),  # LaMo's Config has it (Atari protocol)
+                       device=self.device, autocast_dtype=self.autocast_dtype, workers=cfg.eval_workers,
+                       # FSDP: every forward is a collective, so every rank runs every episode
+                       rank=0 if cfg.fsdp else self.dist.rank, world_size=1 if cfg.fsdp else self.dist.world_size,
+                       compile=cfg.compile, compile_mode=cfg.compile_mode, compile_backend=cfg.compile_backend)
+        self._evaluator = ev  # closed by report()
+        return ev
 
     def trainer(self, policy: torch.nn.Module, optimizer, scheduler, *, params: dict[str, int],
                 evaluator: Evaluator | None = None, stateful: dict[str, Any] | None = None,
