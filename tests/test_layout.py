@@ -164,7 +164,8 @@ def test_reading_never_imports_making():
     assert not bad, "\n".join(bad)
 
 
-TRAINER_PARTS = ("schedule", "step", "write_errors", "scalars", "signals", "divergence", "checkpointing")
+TRAINER_PARTS = ("schedule", "step", "write_errors", "scalars", "signals", "divergence", "checkpointing",
+                 "online_rollouts", "init_from")
 TRAINER_COMPOSERS = ("loop", "online", "session")
 # Calls that change process-wide state: a run makes them in OfflineSession.start(),
 # OfflineTrainer.resume() and steps(), never while an object is being constructed.
@@ -173,13 +174,29 @@ GLOBAL_CALLS = ("manual_seed", "set_num_threads", "set_rng_state", "init_distrib
 
 def test_trainer_parts_sit_below_the_trainer():
     """Each one-job module of the trainer (schedule, step options, write errors, scalars,
-    signals, divergence, checkpointing) imports none of the modules that compose them."""
+    signals, divergence, checkpointing, the online collection step, the --init-from loading)
+    imports none of the modules that compose them."""
     g = _import_graph()
     bad = [f"trainer.{part} imports {imp}" for part in TRAINER_PARTS
            for imp in g[f"torchrl_lamo.trainer.{part}"]
            if imp.rsplit(".", 1)[-1] in TRAINER_COMPOSERS and imp.startswith("torchrl_lamo.trainer.")]
     assert not bad, "\n".join(bad)
 
+
+
+def test_what_a_config_validation_calls_loads_no_torch():
+    """``online_lamo.py``'s ``Config.validate`` checks the budget (``OnlinePlan``) and the run
+    folder (``check_offline_run``) before any work: those modules import torch on first use only,
+    so a refused flag answers in about a second (as ``trainer.config`` does)."""
+    import os
+    import subprocess
+    import sys
+
+    code = ("import sys, torchrl_lamo.trainer.online_rollouts, torchrl_lamo.trainer.init_from; "
+            "print(sorted(m for m in sys.modules if m == 'torch' or m.startswith('torch.')))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO, check=True,
+                         env={**os.environ, "PYTHONPATH": str(REPO)})
+    assert out.stdout.strip() == "[]", out.stdout + out.stderr
 
 def test_trainer_constructors_are_small_and_change_nothing_global():
     bad = []
