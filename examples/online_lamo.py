@@ -11,6 +11,9 @@ returns they achieved, oldest evicted) and ``--updates-per-rollout`` updates of 
 -act_dim; averaged over real steps) follow; the language term is optional (``--lm-weight``).
 Evaluation is the offline scripts' (deterministic action, the same episodes' seeds rule) at the
 end of the offline phase and every ``--online-eval-every`` online env steps. docs/online.md.
+The parts are the library's: the buffer, loss and trainer (``torchrl_lamo.trainer.online``), the
+collection step and its record (``trainer.online_rollouts``), the run folder (``trainer.init_from``)
+and TorchRL's ODT (``torchrl_lamo.make_torchrl_odt_actor``); this file is the config and the loop.
 
 Baselines on the same data, budget and loop (``results.json``'s ``policy`` names what ran):
 ``--ablation no-pretrain`` is LaMo w/o pre-training (the same LM architecture and LoRA
