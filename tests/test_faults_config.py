@@ -291,14 +291,25 @@ def test_smollm2_facts_come_from_the_gguf_header():
         ("llama", 30, 576, 8192, False)
 
 
-def test_user_errors_share_one_base():
-    from torchrl_lamo._utils.errors import UsageError, UserError
+def test_user_errors_share_one_base(capsys):
+    """cli() prints every UserError as one line and exits 2; any other exception is a bug and
+    keeps its traceback."""
+    from torchrl_lamo._utils.errors import SaveError, UsageError, UserError
     from torchrl_lamo.datasets.errors import DatasetCorruptError, DatasetNotFoundError, InvalidDataError
-    from torchrl_lamo.trainer.config import _is_user_error
+    from torchrl_lamo.trainer.config import cli
 
-    for cls in (UsageError, DatasetCorruptError, DatasetNotFoundError, InvalidDataError):
-        assert issubclass(cls, UserError) and _is_user_error(cls("x"))
-    assert not _is_user_error(RuntimeError("a bug"))
+    def raising(err):
+        def main(argv):
+            raise err
+        return main
+
+    for cls in (UsageError, SaveError, DatasetCorruptError, DatasetNotFoundError, InvalidDataError):
+        assert issubclass(cls, UserError)
+        with pytest.raises(SystemExit) as e:
+            cli(raising(cls(f"bad {cls.__name__}")), [])
+        assert e.value.code == 2 and capsys.readouterr().err == f"error: bad {cls.__name__}\n"
+    with pytest.raises(RuntimeError, match="a bug"):
+        cli(raising(RuntimeError("a bug")), [])
 
 
 # ====================================================================== a check must not refuse a good preset

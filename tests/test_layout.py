@@ -181,9 +181,32 @@ def test_trainer_parts_sit_below_the_trainer():
     assert not bad, "\n".join(bad)
 
 
+# trainer.config: one job per module, each importing only the ones before it (its __init__
+# re-exports them all); module-level imports stay light, so a script's --help answers at once.
+CONFIG_ORDER = ("values", "memory", "base", "saved", "presets", "parsing", "entry")
+HEAVY = ("torch", "transformers", "yaml", "torchrl", "tensordict")
+
+
+def test_config_modules_import_in_order_and_nothing_heavy_at_module_level():
+    g = _import_graph()
+    pkg = "torchrl_lamo.trainer.config"
+    assert {m for m in g if m.startswith(pkg + ".")} == {f"{pkg}.{m}" for m in CONFIG_ORDER}
+    bad = []
+    for i, mod in enumerate(CONFIG_ORDER):
+        for imp in g[f"{pkg}.{mod}"]:
+            if imp.startswith(pkg + ".") and CONFIG_ORDER.index(imp.rsplit(".", 1)[1]) >= i:
+                bad.append(f"config.{mod} imports {imp}, not a module before it")
+        tree = ast.parse((ROOT / "trainer" / "config" / f"{mod}.py").read_text())
+        for node in tree.body:  # module level only: functions import torch, transformers, yaml when called
+            names = [a.name for a in node.names] if isinstance(node, ast.Import) else \
+                [node.module] if isinstance(node, ast.ImportFrom) and not node.level else []
+            bad += [f"config.{mod} imports {n} at module level" for n in names if n.split(".")[0] in HEAVY]
+    assert not bad, "\n".join(bad)
+
+
 def test_trainer_constructors_are_small_and_change_nothing_global():
     bad = []
-    for path in sorted((ROOT / "trainer").glob("*.py")):
+    for path in sorted((ROOT / "trainer").rglob("*.py")):
         for cls in ast.walk(ast.parse(path.read_text())):
             if not isinstance(cls, ast.ClassDef):
                 continue

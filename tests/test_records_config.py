@@ -1,6 +1,6 @@
 """Sweep records match on the config a cell resolves to now, not only on its flags.
 
-``--print-config`` (``trainer/config.py``) prints the checked config and exits before any work;
+``--print-config`` (``trainer/config/parsing.py``) prints the checked config and exits before any work;
 ``sweep/records.py`` runs each cell's script with it and compares the result with the record's
 ``results.config``. The grids here point at a tiny script in ``tmp_path`` that uses
 ``parse_config`` with presets read from a JSON file beside it, so a test changes a preset

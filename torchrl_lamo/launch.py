@@ -19,7 +19,7 @@ import sys
 
 __all__ = ["main", "DOCUMENTED_EXIT_CODES"]
 
-# What a worker exits with on purpose (trainer/config.py cli): usage error, divergence, SIGINT, SIGTERM.
+# What a worker exits with on purpose (trainer/config/entry.py cli): usage error, divergence, SIGINT, SIGTERM.
 DOCUMENTED_EXIT_CODES = (2, 3, 130, 143)
 _MEANING = {2: "a usage error", 3: "a diverged run", 130: "stopped by SIGINT", 143: "stopped by SIGTERM"}
 

@@ -21,6 +21,8 @@ def one_line_error(parser: argparse.ArgumentParser, message: str):
     """argparse's error as one ``error: ...`` line on stderr and exit 2; an unknown flag that starts
     a known one (an abbreviation) or resembles one says which."""
     hints = []
+    # argparse's parse_args reports flags no action took as "unrecognized arguments: ..." (through
+    # gettext: under a translated locale the match fails and the line comes without a hint)
     m = re.match(r"unrecognized arguments: (.*)", message)
     if m:
         known = sorted({o for a in _all_actions(parser) for o in a.option_strings
@@ -38,11 +40,21 @@ def one_line_error(parser: argparse.ArgumentParser, message: str):
 
 
 def _all_actions(parser: argparse.ArgumentParser):
-    yield from parser._actions
-    for action in parser._actions:  # a sub-command's own flags
-        if isinstance(action, argparse._SubParsersAction):
+    """Every action of ``parser`` and of its sub-commands' parsers, for the hint only.
+
+    argparse has no public way to list a parser's options, so this reads ``parser._actions``
+    (every action, those of argument groups too: HfArgumentParser puts a dataclass with an
+    ``_argument_group_name`` in a group) and recognises a sub-command action by
+    ``argparse._SubParsersAction``, whose public ``choices`` maps each name to its parser. Both
+    have been argparse's since Python 3.2 (argcomplete reads them the same way). Should they
+    change, there is no hint; the error line itself does not depend on them."""
+    actions = getattr(parser, "_actions", ())
+    yield from actions
+    subcommands = getattr(argparse, "_SubParsersAction", ())
+    for action in actions:  # a sub-command's own flags
+        if subcommands and isinstance(action, subcommands):
             for sub in action.choices.values():
-                yield from sub._actions
+                yield from _all_actions(sub)
 
 
 class OneLineErrors:

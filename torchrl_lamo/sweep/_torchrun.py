@@ -15,7 +15,7 @@ import sys
 
 __all__ = ["main"]
 
-STOPPED = (130, 143)  # what a worker exits with after SIGINT / SIGTERM (trainer/config.py cli)
+STOPPED = (130, 143)  # what a worker exits with after SIGINT / SIGTERM (trainer/config/entry.py cli)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -3,7 +3,7 @@
 A grid's ``preset:`` and ``args:`` are the scripts' flags, which the grid loader cannot know:
 ``preset: smok`` or ``args: [--stepz, "5"]`` used to pass, start every cell, fail in each
 (with its retries) and leave a run folder per cell. Here each distinct command a sweep is about
-to run is run first with ``--print-config`` (``trainer/config.py``: it parses and checks every
+to run is run first with ``--print-config`` (``trainer/config/parsing.py``: it parses and checks every
 flag, prints the config and exits 0 before any work, importing no torch), into a throwaway
 ``--out``. Cells that differ only in ``--seed`` share one check; a run resumed from its
 checkpoint runs its saved config, so one ``--resume DIR SESSION_ARGS`` check stands for all of

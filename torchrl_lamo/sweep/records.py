@@ -39,7 +39,7 @@ from typing import Any
 
 from .._utils.io import atomic_write_json
 from ..envs.tasks import default_dataset
-from ..trainer.config import _NOT_SAVED, SESSION_FIELDS
+from ..trainer.config import NOT_SAVED, SESSION_FIELDS
 from .grid import Cell, Grid
 
 __all__ = ["FORMAT", "NOT_COMPARED", "cell_signature", "config_diff", "raw_record", "read_record", "record_path",
@@ -49,7 +49,7 @@ FORMAT = 1
 DROPPED = ("train_log",)  # per-step losses: in the run folder's results.json and log.csv
 # Config fields that do not define a cell's experiment: this invocation's options (they may
 # change on --resume), the run folder, and the flags about where a config comes from.
-NOT_COMPARED = frozenset(SESSION_FIELDS) | frozenset(_NOT_SAVED) | {"out", "overwrite", "resume", "config",
+NOT_COMPARED = frozenset(SESSION_FIELDS) | frozenset(NOT_SAVED) | {"out", "overwrite", "resume", "config",
                                                                     "progress"}
 RESOLVE_TIMEOUT_S = 600.0
 

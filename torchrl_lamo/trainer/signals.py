@@ -17,7 +17,7 @@ import signal
 import time
 
 from .._utils.distributed import DistInfo
-from .config import TrainingInterrupted
+from .config.entry import TrainingInterrupted
 
 __all__ = ["SignalGuard"]
 
