@@ -69,7 +69,7 @@ def _batch(B: int, K: int, g: torch.Generator) -> TensorDict:
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0], allow_abbrev=False)
     p.add_argument("--steps", type=int, default=15, help="timed training steps per method (after 3 warm-up)")
     p.add_argument("--repeats", type=int, default=3, help="timed held-out evaluations per method")
     p.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "heldout_cost_cpu.json"))
