@@ -122,4 +122,3 @@ def _free_gpu(device: str) -> int | None:
         return int(torch.cuda.mem_get_info(index)[0])
     except Exception:  # noqa: BLE001 - no driver, bad index: resolve_device reports it later
         return None
-

@@ -73,4 +73,3 @@ def paper_backbone(env: str, ratio: float | None) -> str:
         return get_task(env).paper.backbone(ratio)
     except ValueError:
         return "gpt2"
-

@@ -76,4 +76,3 @@ def saved_config(run_dir: str) -> dict[str, Any]:
         pass
     raise UsageError(f"--resume {run_dir}: cannot read the run's config from {path} ({first_error}) nor from "
                      "its config.yaml; is this a run folder?") from None
-

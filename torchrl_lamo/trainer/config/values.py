@@ -100,4 +100,3 @@ def checked_values(values: dict[str, Any], config_cls, where: str) -> dict[str, 
 def check(ok: bool, name: str, value, rule: str) -> None:
     if not ok:
         raise UsageError(f"{flag(name)} {value}: {rule}.")
-
