@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -146,7 +147,7 @@ def _grid(tmp_path: Path, script: Path, records: Path, name: str = "grid.yaml") 
     path.write_text(yaml.safe_dump({
         "name": "tiny", "root": str(script.parent), "out": str(tmp_path / "runs"), "records": str(records),
         "preset": "cpu", "tasks": ["hopper"], "ratios": [1], "seeds": [0],
-        "methods": {"tiny": {"script": script.name}}, "args": ["--hidden", "16"],
+        "methods": {"tiny": {"script": os.path.relpath(script, tmp_path)}}, "args": ["--hidden", "16"],
         "session_args": ["--no-progress"]}))
     return path
 
@@ -228,10 +229,10 @@ def test_a_script_that_cannot_resolve_leaves_its_record_unmatched(tmp_path, caps
     _tiny(tmp_path / "s", {**PRESETS, "cpu": {**PRESETS["cpu"], "steps": 0}})  # the preset no longer validates
     # The record is not taken as this cell's (it cannot be checked) ... and the pre-flight then refuses
     # the grid before any cell starts, naming the cell and the bad value (it would fail in every cell).
-    with pytest.raises(UsageError, match=r"tiny hopper r=1 s=0: tiny.py: --steps 0: must be >= 1\. No cell was started"):
+    with pytest.raises(UsageError, match=r"tiny hopper r=1 s=0: s/tiny.py: --steps 0: must be >= 1\. No cell was started"):
         main([str(grid), "--out", str(fresh), "--dry-run"])
     out = capsys.readouterr().out
-    assert "[sweep] record of tiny hopper r=1 s=0 cannot be checked (tiny.py --print-config: --steps 0: must be " \
+    assert "[sweep] record of tiny hopper r=1 s=0 cannot be checked (s/tiny.py --print-config: --steps 0: must be " \
            ">= 1.); the cell runs again" in out
     assert not (fresh / "tiny").exists()
 
