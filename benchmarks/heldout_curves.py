@@ -102,6 +102,7 @@ def summarise(curves: dict[tuple[str, str], dict[int, dict[int, float]]]) -> dic
                 diffs = [a[s] - b[s] for s in test["seeds"]]
                 ci = _intervals({"d": diffs})["d"] if diffs else {}
                 comps.append({"other": m, "step": finals[m]["step"], **test,
+                              "diff": sum(diffs) / len(diffs) if diffs else None,  # also for one pair (no test)
                               "diff_low": ci.get("low"), "diff_high": ci.get("high")})
                 family.append(comps[-1])
         out["tasks"][task] = {"methods": present, "curves": {m: {s: per_step[s][m] for s in steps if m in per_step[s]}
@@ -127,6 +128,13 @@ def write_markdown(summary: dict[str, Any], path: Path, note: str) -> None:
             per = ", ".join(f"{s}: {v:.4f}" for s, v in f["by_seed"].items())
             lines.append(f"| {LABELS.get(m, m)} | {f['step']} | {_fmt(f.get('value'))} "
                          f"[{_fmt(f.get('low'))}, {_fmt(f.get('high'))}] | {f.get('n', 0)} | {per} |")
+        steps = sorted({st for c in t["curves"].values() for st in c})
+        lines += ["", "Curve (mean over the seeds that reached each step; intervals in the JSON and the plot):", "",
+                  "| method | " + " | ".join(f"step {st}" for st in steps) + " |", "|---" * (len(steps) + 1) + "|"]
+        for m in t["methods"]:
+            c = t["curves"][m]
+            lines.append(f"| {LABELS.get(m, m)} | " + " | ".join(_fmt(c[st]["value"]) if st in c else "-"
+                                                              for st in steps) + " |")
         if t["comparisons"]:
             lines += ["", "| LaMo minus | mean difference [interval] | pairs | p (exact) | p Holm | smallest p possible |",
                       "|---|---|---|---|---|---|"]
@@ -147,6 +155,7 @@ def plot(summary: dict[str, Any], path: Path, title: str) -> None:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    import matplotlib.ticker
 
     tasks = list(summary["tasks"])
     fig, axes = plt.subplots(1, len(tasks), figsize=(5.5 * len(tasks), 4), squeeze=False)
@@ -155,7 +164,9 @@ def plot(summary: dict[str, Any], path: Path, title: str) -> None:
             steps = sorted(curve)
             ax.plot(steps, [curve[s]["value"] for s in steps], marker="o", ms=3, label=LABELS.get(m, m))
             ax.fill_between(steps, [curve[s]["low"] for s in steps], [curve[s]["high"] for s in steps], alpha=0.2)
-        ax.set(title=task, xlabel="training step", ylabel="held-out action MSE", yscale="log")
+        ax.set(title=task, xlabel="training step", ylabel="held-out action MSE (log scale)", yscale="log")
+        ax.yaxis.set_major_formatter(matplotlib.ticker.FormatStrFormatter("%.2f"))
+        ax.yaxis.set_minor_formatter(matplotlib.ticker.FormatStrFormatter("%.2f"))
         ax.grid(alpha=0.3)
     axes[0][0].legend(fontsize=8)
     fig.suptitle(title, fontsize=9)
