@@ -58,6 +58,7 @@ _LABELS = {
     "torchrl-dt": dict(paper="DT", label="TorchRL DT"),
     "bc": dict(paper="BC", label="BC"),
     "lamo-no-pretrain": dict(paper=None, label="LaMo w/o pre-training"),
+    "lamo-full": dict(paper=None, label="LaMo, full fine-tuning"),
     "lamo-lm0.1": dict(paper="LaMo", label="LaMo, language term 0.1"),
     "lamo-lm0": dict(paper=None, label="LaMo, language term 0"),
     "wiki-rl": dict(paper=None, label="Wiki-RL"),

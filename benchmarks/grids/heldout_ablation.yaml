@@ -29,7 +29,7 @@ args: [--generate-transitions, "1000000", --steps, "2000", --eval-every, "250", 
 methods:
   lamo: {}
   lamo-no-pretrain: {}
-  lamo-full: {script: examples/offline_lamo.py, args: [--ablation, full]}
+  lamo-full: {script: ../../examples/offline_lamo.py, args: [--ablation, full]}
   dt-paper: {}
 session_args: [--no-progress]
 retries: 1
