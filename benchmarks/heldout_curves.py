@@ -195,7 +195,7 @@ def load_records(grid_path: Path, run_folders: bool) -> tuple[list[dict[str, Any
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], allow_abbrev=False)
     p.add_argument("--grid", type=Path, default=ROOT / "benchmarks" / "grids" / "heldout_ablation_short.yaml")
     p.add_argument("--run-folders", action="store_true", help="read the run folders' results.json, not the records")
     p.add_argument("--out-prefix", type=Path, default=ROOT / "benchmarks" / "results" / "heldout_short")
