@@ -119,8 +119,10 @@ def test_torchrun_example_killed_and_resumed_equals_an_unbroken_run(data_root, t
         time.sleep(0.05)
     proc.send_signal(signal.SIGTERM)  # torchrun forwards it to both ranks
     log = proc.communicate(timeout=120)[0]
-    if proc.returncode == 0:
-        pytest.skip("the run finished before the signal landed (a very fast machine)")
+    if proc.returncode == 0 or json.loads((out / "results.json").read_text())["finished"]:
+        # The signal landed after the last step (the final evaluation's bookkeeping): the run
+        # finished, and torchrun, signalled itself, exits non-zero. Nothing was left to resume.
+        pytest.skip("the run finished before the signal landed (a fast or a very loaded machine)")
     assert "checkpoint saved. Continue with --resume" in log or "stopped at once" in log, log[-3000:]
     assert not json.loads((out / "results.json").read_text())["finished"]
     _check(_torchrun([script, "--resume", str(out), "--no-progress"]))

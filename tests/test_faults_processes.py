@@ -226,13 +226,15 @@ def test_two_sweeps_on_one_grid_the_second_exits_2_naming_the_first(tmp_path):
 def test_a_grid_its_script_refuses_stops_before_any_cell(tmp_path, change, bad):
     grid = tmp_path / "grid.yaml"
     grid.write_text(yaml.safe_dump({"root": str(ROOT), "out": str(tmp_path / "runs"), "preset": "smoke",
+                                    "method_table": str(ROOT / "benchmarks" / "grids" / "methods.yaml"),
                                     "tasks": ["hopper"], "ratios": [1], "seeds": [0, 1], "methods": ["lamo", "bc"],
                                     "args": ["--generate-transitions", "0"], **change}))
     proc = _sweep(grid)
     out, err = proc.communicate(timeout=300)
     assert proc.returncode == 2, (out, err)
     lines = err.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith(f"error: {grid}: lamo hopper r=1 s=0: examples/offline_lamo.py: ")
+    assert len(lines) == 1 and lines[0].startswith(f"error: {grid}: lamo hopper r=1 s=0: ")
+    assert "examples/offline_lamo.py: " in lines[0]  # the script, as the grid's method table resolves it
     assert bad in lines[0] and "No cell was started" in lines[0]
     assert not (tmp_path / "runs").exists()  # nothing written
 
