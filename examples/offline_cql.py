@@ -138,8 +138,7 @@ def main(argv=None) -> dict:
     s = OfflineSession(cfg, "cql", "CQL").start()
     data, device = s.data, s.device
     scale = return_range_reward_scale(data) if cfg.normalize_reward else 1.0
-    transitions = TransitionSampler(data, cfg.batch_size, cfg.seed, dataset=s.dataset_info["resolved"],
-                                    reward_scale=scale, device=device)
+    transitions = TransitionSampler(data, cfg.batch_size, cfg.seed, reward_scale=scale, device=device)
     loss, policy, optimizer, scheduler, updater = build(cfg, data.obs_dim, data.act_dim, device)
     params = param_counts(loss, "actor", ("qvalue",))
     trainer = s.trainer(policy, optimizer, scheduler, params=params, evaluator=s.evaluator(context_len=1),

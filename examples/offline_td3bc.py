@@ -98,7 +98,7 @@ def main(argv=None) -> dict:
 
     s = OfflineSession(cfg, "td3bc", "TD3+BC").start()
     data, device = s.data, s.device
-    transitions = TransitionSampler(data, cfg.batch_size, cfg.seed, dataset=s.dataset_info["resolved"], device=device)
+    transitions = TransitionSampler(data, cfg.batch_size, cfg.seed, device=device)
     loss, policy, optimizer, scheduler, updater = build(cfg, data.obs_dim, data.act_dim, device)
     params = param_counts(loss, "actor", ("qvalue",))
     trainer = s.trainer(policy, optimizer, scheduler, params=params, evaluator=s.evaluator(context_len=1),

@@ -24,6 +24,7 @@ from torchrl_lamo.datasets import (
     ensure_dataset,
     generated_dataset_id,
     load_minari_tensordict,
+    resolve_dataset,
 )
 from torchrl_lamo.data_making.behaviour import make_actor_net
 
@@ -202,21 +203,24 @@ def small_generator(monkeypatch, random_policy):
 
 
 def test_ensure_dataset_generates_only_the_canonical_name(roots, small_generator):
-    name, generated, secs = ensure_dataset("hopper-medium", task="hopper", generate_transitions=120, progress=False)
-    assert (name, generated) == ("torchrl_lamo/hopper/medium-120-seed0-v0", True) and secs > 0
+    resolved, generated, secs = ensure_dataset("hopper-medium", task="hopper", generate_transitions=120, progress=False)
+    name = resolved.dataset_id
+    assert (name, generated, resolved.source) == ("torchrl_lamo/hopper/medium-120-seed0-v0", True, "generated")
+    assert secs > 0 and resolved.path == roots / name and resolved.task.name == "hopper"
     assert not (roots / DATASET_ID).exists()
     assert LaMoReplayBuffer(name, allow_download=False).num_transitions >= 120
     again = ensure_dataset("hopper-medium", task="hopper", generate_transitions=120, progress=False)
-    assert again == (name, False, 0.0) and len(small_generator) == 1  # reused, not regenerated
+    assert again == (resolved, False, 0.0) and len(small_generator) == 1  # reused, not regenerated
     # the task's sized id is generated with the id's own size and seed
     sized = "torchrl_lamo/hopper/medium-80-seed4-v0"
     got = ensure_dataset(sized, task="hopper", generate_transitions=5, progress=False)
-    assert got[:2] == (sized, True) and small_generator[-1][1]["transitions"] == 80
+    assert (got[0].dataset_id, got[1]) == (sized, True) and small_generator[-1][1]["transitions"] == 80
     assert small_generator[-1][1]["seed"] == 4
-    # nothing to generate: the name is returned as is
+    # nothing to generate: the name resolves to the canonical dataset, the value resolve_dataset gives
     write_dataset(roots, rollout_episodes(limits=(5, 6)))
-    assert ensure_dataset("hopper-medium", task="hopper", generate_transitions=120, progress=False) == \
-        ("hopper-medium", False, 0.0)
+    found = ensure_dataset("hopper-medium", task="hopper", generate_transitions=120, progress=False)
+    assert found == (resolve_dataset("hopper-medium", allow_download=False), False, 0.0)
+    assert found[0].dataset_id == DATASET_ID
 
 
 @pytest.mark.parametrize("name, needles", [

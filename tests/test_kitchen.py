@@ -232,8 +232,8 @@ def test_resolution_order_and_the_one_line_error(scripted, monkeypatch):
     assert resolve_dataset("D4RL/kitchen/partial-v2").task is get_task("kitchen-partial")
     # the trainers' entry point: an existing sized dataset is reused, never regenerated
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(root))
-    assert ensure_dataset("kitchen-partial-medium", task="kitchen-partial", generate_transitions=600) == \
-        ("torchrl_lamo/kitchen/scripted-partial-600-seed0-v0", False, 0.0)
+    found, generated, secs = ensure_dataset("kitchen-partial-medium", task="kitchen-partial", generate_transitions=600)
+    assert (found.dataset_id, generated, secs) == ("torchrl_lamo/kitchen/scripted-partial-600-seed0-v0", False, 0.0)
     rb = LaMoReplayBuffer(str(path), context_len=5, batch_size=4)
     assert rb.task is get_task("kitchen-partial") and rb.return_scale == 1.0 and rb.max_ep_len == 280
     assert rb.info()["return_mean"] == pytest.approx(8 / 3) and rb.sample()["observation"].shape == (4, 5, 59)

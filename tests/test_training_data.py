@@ -26,3 +26,22 @@ def test_unresolved_dataset_is_an_error_not_a_substitution(tmp_path, monkeypatch
         load_offline_data(name, get_task("hopper"), ratio=1.0, seed=0, context_len=4, batch_size=2,
                           generate_transitions=300, progress=False)
     assert not any(tmp_path.rglob("metadata.json"))  # nothing was generated
+
+
+def test_the_name_is_resolved_once(tmp_path, monkeypatch):
+    """The run's data are the files found at the start: a dataset that appears under the name's
+    first choice afterwards (the official Minari one) changes neither the record nor what the
+    transition sampler of the TD-learning baselines reads."""
+    from _tiny_minari import DATASET_ID, rollout_episodes, write_dataset
+
+    from torchrl_lamo.datasets import TransitionSampler, resolve_dataset
+
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path))
+    write_dataset(tmp_path, rollout_episodes())
+    rb, info = load_offline_data("hopper-medium", get_task("hopper"), ratio=1.0, seed=0, context_len=4, batch_size=2,
+                                 progress=False)
+    assert info["resolved"] == rb.dataset_id == rb.resolved.dataset_id == DATASET_ID
+    write_dataset(tmp_path, rollout_episodes(seed=1), dataset_id="mujoco/hopper/medium-v0")
+    assert resolve_dataset("hopper-medium", allow_download=False).dataset_id == "mujoco/hopper/medium-v0"
+    sampler = TransitionSampler(rb, 4, 0)  # reads rb.resolved: the rows are checked against the buffer's
+    assert sampler.num_transitions == rb.num_transitions

@@ -9,7 +9,7 @@ from __future__ import annotations
 import time
 
 from ..datasets.errors import DatasetNotFoundError, UnknownDatasetError
-from ..datasets.resolve import (generated_dataset_id, has_generator, is_minari_dir, minari_root,
+from ..datasets.resolve import (ResolvedDataset, generated_dataset_id, has_generator, is_minari_dir, minari_root,
                                 parse_generated_dataset_id, resolve_dataset)
 from ..envs.tasks import Task, get_task
 from . import generate
@@ -18,11 +18,13 @@ __all__ = ["ensure_dataset"]
 
 
 def ensure_dataset(name: str, *, task: Task | str, generate_transitions: int | None, data_seed: int = 0,
-                   progress: bool = True) -> tuple[str, bool, float]:
+                   progress: bool = True) -> tuple[ResolvedDataset, bool, float]:
     """Resolve ``name`` for the trainers, generating it when asked and allowed.
 
-    Returns ``(dataset, generated_now, generation_seconds)``: ``dataset`` is the name or
-    Minari id to load (``LaMoReplayBuffer(dataset, allow_download=False)``).
+    Returns ``(resolved, generated_now, generation_seconds)``: ``resolved`` is the
+    :class:`~torchrl_lamo.datasets.ResolvedDataset` to load, the one value the rest of a run passes
+    on (``LaMoReplayBuffer(resolved)``), so the name is never looked up a second time, where a
+    dataset appearing in between could give another answer.
 
     Generates (from the committed behaviour policy) only when all of these hold:
     ``name`` is exactly the task's canonical name (``"<task>-medium"``) or one of that
@@ -41,8 +43,7 @@ def ensure_dataset(name: str, *, task: Task | str, generate_transitions: int | N
     own_id = parsed is not None and parsed[0].name == task.name
     generatable = bool(generate_transitions) and (canonical or own_id) and has_generator(task)
     try:
-        resolve_dataset(name, allow_download=not generate_transitions)
-        return name, False, 0.0
+        return resolve_dataset(name, allow_download=not generate_transitions), False, 0.0
     except UnknownDatasetError:
         raise
     except DatasetNotFoundError as err:
@@ -57,7 +58,7 @@ def ensure_dataset(name: str, *, task: Task | str, generate_transitions: int | N
         target = name
     root = minari_root()
     if is_minari_dir(root / target):
-        return target, False, 0.0
+        return ResolvedDataset(root / target, target, task, "generated"), False, 0.0
     print(f"Dataset {name!r} not found (searched: {'; '.join(searched)}): generating {target} ({n} transitions, "
           f"seed {seed}) from the " + {"atari": "committed RAM controller", "kitchen": "scripted controller"}.get(
               task.suite, "committed behaviour policy") + "...")
@@ -67,4 +68,5 @@ def ensure_dataset(name: str, *, task: Task | str, generate_transitions: int | N
     generate.generate_dataset(task.dataset_names[0], transitions=n, seed=seed, dataset_id=target, progress=progress,
                               exist_ok=True, info=info)
     generated = info.get("generated", True)
-    return target, generated, (time.perf_counter() - t0) if generated else 0.0
+    return ResolvedDataset(root / target, target, task, "generated"), generated, \
+        (time.perf_counter() - t0) if generated else 0.0

@@ -83,11 +83,13 @@ class LaMoReplayBuffer:
         replay_buffer: the underlying :class:`torchrl.data.ReplayBuffer`.
         heldout: the :class:`~torchrl_lamo.datasets.holdout.HeldOutSet` (empty unless asked for).
         storage_data: the kept, preprocessed transitions (TensorDict [num_transitions]).
+        resolved: the :class:`~torchrl_lamo.datasets.ResolvedDataset` the data were read from
+            (``None`` for a buffer built from a TensorDict).
     """
 
     def __init__(
         self,
-        dataset: str | os.PathLike | TensorDict,
+        dataset: str | os.PathLike | ResolvedDataset | TensorDict,
         ratio: float = 1.0,
         seed: int = 0,
         context_len: int = 20,
@@ -106,11 +108,12 @@ class LaMoReplayBuffer:
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
         if isinstance(dataset, TensorDict):
-            data, self.dataset_id, self.source = dataset, "<tensordict>", "tensordict"
+            data, self.dataset_id, self.source, self.resolved = dataset, "<tensordict>", "tensordict", None
             check_values(data, "<tensordict>")  # a dataset loaded by name was checked by the loader
         else:
             resolved: ResolvedDataset = resolve_dataset(dataset, allow_download=allow_download)
             data = load_minari_tensordict(resolved)
+            self.resolved = resolved  # where the data were read: a TransitionSampler reads the same files
             self.dataset_id, self.source = resolved.dataset_id, resolved.source
             task = task or resolved.task
         self.task = task

@@ -59,7 +59,7 @@ class TransitionSampler:
         batch_size: transitions per :meth:`sample` (default: the buffer's).
         seed: seed of this sampler's generator (default: the buffer's seed).
         dataset: the loader TensorDict, dataset name, Minari id or path the buffer was built
-            from (default: the buffer's ``dataset_id``; required for a buffer built from a TensorDict).
+            from (default: the buffer's ``resolved`` dataset; required for a buffer built from a TensorDict).
         reward_scale: rewards are multiplied by it (see :func:`return_range_reward_scale`).
         device: where the transitions live and batches are returned.
 
@@ -74,7 +74,7 @@ class TransitionSampler:
         if data is None:
             if buffer.source == "tensordict":
                 raise ValueError("this buffer was built from a TensorDict: pass it as dataset=")
-            data = buffer.dataset_id
+            data = buffer.resolved  # the files the buffer read, not its name looked up again
         if not isinstance(data, TensorDict):
             from .loader import load_minari_tensordict
             from .resolve import resolve_dataset

@@ -23,7 +23,6 @@ from ..datasets import LaMoReplayBuffer
 from ..datasets.fingerprint import data_fingerprint
 from ..datasets.frame_buffer import FrameReplayBuffer
 from ..data_making.ensure import ensure_dataset
-from ..datasets.resolve import resolve_dataset
 from ..envs.tasks import Task, get_task
 
 __all__ = ["load_offline_data", "small_data_warning", "env_dims", "DataChangedError", "DataMismatchError"]
@@ -46,7 +45,7 @@ def load_offline_data(dataset: str, task: Task, *, ratio: float, seed: int, cont
                       pinned: dict | None = None, run_path=None, heldout_episodes: int = 0,
                       heldout_segments: int = 256):
     """Returns ``(buffer, info)``; ``info`` holds ``generated_this_run``, ``generation_time_s``,
-    ``resolved`` (the name or id that was loaded), ``fingerprint``, ``env_check`` and, for a dataset
+    ``resolved`` (the Minari id that was loaded), ``fingerprint``, ``env_check`` and, for a dataset
     that records no env id, ``note``.
 
     ``pinned`` (on ``--resume``: what :meth:`RunDir.pinned_data` read from the run folder ``run_path``)
@@ -58,18 +57,14 @@ def load_offline_data(dataset: str, task: Task, *, ratio: float, seed: int, cont
         dtask = None  # a path or Minari id: its task is checked after loading
     if dtask is not None and dtask.name != task.name:
         raise UsageError(f"--dataset {dataset} is a {dtask.name} dataset but --env is {task.name}; make them match.")
-    name, generated, gen_time = ensure_dataset(dataset, task=task, generate_transitions=generate_transitions,
-                                               data_seed=data_seed, progress=progress)
-    try:  # a path lookup: the id is compared before any data is read
-        resolved = resolve_dataset(name, allow_download=False)
-    except Exception:  # noqa: BLE001 - the buffer below raises the datasets package's own error
-        resolved = None
-    if pinned and resolved is not None:
+    resolved, generated, gen_time = ensure_dataset(dataset, task=task, generate_transitions=generate_transitions,
+                                                   data_seed=data_seed, progress=progress)
+    if pinned:  # the id is compared before any data is read
         _check_same_id(pinned, resolved, dataset, run_path)
     env_check = _check_recorded_env(resolved, dataset, task)
     # Atari: single frames stacked at sampling time (FrameReplayBuffer, torchrl_lamo/datasets/frame_buffer.py)
     buffer_cls = FrameReplayBuffer if task.is_atari else LaMoReplayBuffer
-    rb = buffer_cls(name, ratio=ratio, seed=seed, context_len=context_len, batch_size=batch_size,
+    rb = buffer_cls(resolved, ratio=ratio, seed=seed, context_len=context_len, batch_size=batch_size,
                     allow_download=generate_transitions is None, heldout_episodes=heldout_episodes,
                     heldout_segments=heldout_segments)
     if rb.task is not None and rb.task.name != task.name:
@@ -79,7 +74,7 @@ def load_offline_data(dataset: str, task: Task, *, ratio: float, seed: int, cont
     fingerprint = data_fingerprint(rb)
     if pinned:
         _check_same_content(pinned, rb, fingerprint, dataset, run_path)
-    info = {"generated_this_run": generated, "generation_time_s": gen_time, "resolved": name,
+    info = {"generated_this_run": generated, "generation_time_s": gen_time, "resolved": resolved.dataset_id,
             "fingerprint": fingerprint, "env_check": env_check}
     if not env_check["matches"] and rb.task is None:
         recorded = env_check["recorded_env_id"]
@@ -125,7 +120,7 @@ def _recorded_env_id(resolved) -> str | None:
 
 def _check_recorded_env(resolved, dataset: str, task: Task) -> dict:
     """The dataset's env id against ``task``'s; returns what was compared (kept in ``results.json``)."""
-    env_id = _recorded_env_id(resolved) if resolved is not None else None
+    env_id = _recorded_env_id(resolved)
     out = {"recorded_env_id": env_id, "task_env_id": task.env_id, "matches": False}
     if env_id is None:
         return out
