@@ -65,6 +65,9 @@ _LABELS = {
     "iql": dict(paper="IQL", label="IQL"),
     "cql": dict(paper="CQL", label="CQL"),
     "td3bc": dict(paper=None, label="TD3+BC"),
+    "online-lamo": dict(paper=None, label="LaMo, online fine-tuning"),
+    "online-lamo-no-pretrain": dict(paper=None, label="LaMo w/o pre-training, online fine-tuning"),
+    "online-torchrl-odt": dict(paper=None, label="TorchRL online DT"),
 }
 DEFAULT_ALGOS = ("lamo", "dt-paper", "torchrl-dt", "bc")  # the committed cpu-preset table
 ALGOS = _LABELS

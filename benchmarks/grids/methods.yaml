@@ -14,3 +14,7 @@ bc: {script: ../../examples/offline_bc.py}
 iql: {script: ../../examples/offline_iql.py}
 cql: {script: ../../examples/offline_cql.py}
 td3bc: {script: ../../examples/offline_td3bc.py}
+# Online fine-tuning (examples/online_lamo.py, docs/online.md): offline pre-training, then ODT's online phase.
+online-lamo: {script: ../../examples/online_lamo.py}
+online-lamo-no-pretrain: {script: ../../examples/online_lamo.py, args: [--ablation, no-pretrain]}
+online-torchrl-odt: {script: ../../examples/online_lamo.py, args: [--policy, torchrl-odt]}
