@@ -67,11 +67,14 @@ def _intervals(values: dict[str, list[float]]) -> dict[str, dict[str, float]]:
     return {k: {**agg[k]["mean"], "n": len(values[k])} for k in agg}
 
 
-def summarise(curves: dict[tuple[str, str], dict[int, dict[int, float]]]) -> dict[str, Any]:
-    """Curves (per step: mean and interval over the seeds that reached it), the final-step loss
-    (the last step every seed of the method logged) and the paired LaMo-minus-X comparisons."""
+def summarise(curves: dict[tuple[str, str], dict[int, dict[int, float]]], *, reference: str = REFERENCE,
+              labels: dict[str, str] = LABELS) -> dict[str, Any]:
+    """Curves (per step: mean and interval over the seeds that reached it), the final-step value
+    (the last step every seed of the method logged) and the paired ``reference``-minus-X
+    comparisons. Any ``{(method, task): {seed: {step: value}}}`` curves (benchmarks/online_curves.py
+    passes scores over online env steps); methods are ordered as ``labels``."""
     tasks = sorted({t for _, t in curves})
-    methods = [m for m in LABELS if any((m, t) in curves for t in tasks)]
+    methods = [m for m in labels if any((m, t) in curves for t in tasks)]
     methods += sorted({m for m, _ in curves} - set(methods))
     out: dict[str, Any] = {"bootstrap": {"library": "rliable", "statistic": "mean over seeds", **BOOTSTRAP},
                            "tasks": {}}
@@ -93,11 +96,11 @@ def summarise(curves: dict[tuple[str, str], dict[int, dict[int, float]]]) -> dic
         for m in finals:
             finals[m].update(fi.get(m, {}))
         comps = []
-        if REFERENCE in finals:
+        if reference in finals:
             for m in present:
-                if m == REFERENCE or finals[m]["step"] != finals[REFERENCE]["step"]:
+                if m == reference or finals[m]["step"] != finals[reference]["step"]:
                     continue
-                a, b = finals[REFERENCE]["by_seed"], finals[m]["by_seed"]
+                a, b = finals[reference]["by_seed"], finals[m]["by_seed"]
                 test = paired_permutation_test(a, b)
                 diffs = [a[s] - b[s] for s in test["seeds"]]
                 ci = _intervals({"d": diffs})["d"] if diffs else {}
