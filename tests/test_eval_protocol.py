@@ -130,3 +130,23 @@ def test_atari_evaluation_records_its_action_rule_and_the_cap():
     # argmax: index 1 has the largest weight (20) on non-negative rows, so every action is 1 (FIRE)
     assert bool((out["argmax"] == 1).all())
     assert bool((out["sample"] != 1).any())
+
+
+def test_the_curve_draws_every_logged_loss_without_warnings(tmp_path):
+    """curve.png of an online run: its losses (loss_log_likelihood, a negative loss_entropy) are
+    drawn on a symlog axis, with no matplotlib warning (an empty legend warned in every online log)."""
+    import warnings
+
+    from PIL import Image
+
+    from torchrl_lamo.trainer.scoring import plot_curve
+
+    evals = [{"step": s, "target_return": 1800.0, "normalized_score": 10.0 + s} for s in (4, 8)]
+    log = [{"step": s, "loss_log_likelihood": 90.0 - s, "loss_entropy": -0.1 * s, "alpha": 0.1} for s in (1, 2, 3)]
+    offline = [{"step": s, "loss_action": 0.3 / s, "loss_language": 0.0} for s in (1, 2, 3)]
+    for i, train_log in enumerate((log, offline)):
+        path = tmp_path / f"curve{i}.png"
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            plot_curve({"evals": evals, "train_log": train_log, "score": 18.0}, path)
+        assert Image.open(path).size[0] > 500

@@ -94,16 +94,23 @@ def plot_curve(results: dict, path: str | os.PathLike) -> None:
     held = []
     if log:
         steps = [r["step"] for r in log]
-        for key in ("loss_action", "loss_language"):
-            vals = [r.get(key) for r in log]
-            if any(v for v in vals):
-                ax2.plot(steps, vals, label=key)
+        # every loss the run logs: the offline trainer's loss_action / loss_language, the online
+        # trainer's loss_log_likelihood / loss_entropy / loss_alpha
+        plotted = []
+        for key in sorted({k for r in log for k in r if k.startswith("loss_")}):
+            rows = [r for r in log if isinstance(r.get(key), (int, float)) and np.isfinite(r[key])]
+            if any(r[key] for r in rows):  # a term that is off (lambda 0) logs zeros: not drawn
+                ax2.plot([r["step"] for r in rows], [r[key] for r in rows], label=key)
+                plotted += [r[key] for r in rows]
         held = sorted({(e["step"], e["heldout_action_loss"]) for e in evals
                        if isinstance(e.get("heldout_action_loss"), (int, float))})
         if held:  # the same action loss on trajectories never trained on (one value per evaluation)
             ax2.plot([h[0] for h in held], [h[1] for h in held], marker="o", label="heldout_action_loss")
-        ax2.set_yscale("log")
-        ax2.legend(fontsize=8)
+            plotted += [h[1] for h in held]
+        # the online losses go negative (a log-likelihood of a density, an entropy bonus): symlog
+        ax2.set_yscale("log" if all(v > 0 for v in plotted) else "symlog")
+        if ax2.get_legend_handles_labels()[0]:
+            ax2.legend(fontsize=8)
     ax2.set_xlabel("training step")
     ax2.set_ylabel("loss")
     ax2.set_title("training losses, held-out action loss" if log and held else "training losses")
