@@ -56,6 +56,12 @@ class Method:
 
 
 
+
+def _known_fields(mapping: dict, fields, source: str, where: str) -> None:
+    unknown = sorted(set(mapping) - set(fields))
+    if unknown:
+        raise UsageError(f"{source}: {where}: unknown field {unknown[0]!r}; the fields are {', '.join(fields)}.")
+
 def method_table(v: Any, source: str, folder: Path) -> tuple[Path | None, dict[str, dict[str, Any]]]:
     """A grid's ``method_table:`` (a path relative to the grid's folder) and the table it names."""
     if v is None:
@@ -147,10 +153,7 @@ def _method(name: str, spec: Any, source: str, folder: Path, table: dict[str, di
         spec = {}
     if not isinstance(spec, dict):
         raise UsageError(f"{source}: {where} must be a mapping (script or module, args, preset, resources).")
-    unknown = sorted(set(spec) - set(METHOD_FIELDS))
-    if unknown:
-        raise UsageError(f"{source}: {where}: unknown field {unknown[0]!r}; the fields are "
-                         f"{', '.join(METHOD_FIELDS)}.")
+    _known_fields(spec, METHOD_FIELDS, source, where)
     if "script" in spec and "module" in spec:
         raise UsageError(f"{source}: {where} gives both script and module; keep one.")
     # A spec's own script/module (relative to the grid's folder) replaces the table's; the table's
@@ -197,10 +200,7 @@ def _resources(v: Any, where: str, source: str) -> Resources:
         return Resources()
     if not isinstance(v, dict):
         raise UsageError(f"{source}: {where} must be a mapping, e.g. resources: {{cpus: 2, gpus: 0.25}}.")
-    unknown = sorted(set(v) - set(RESOURCE_FIELDS))
-    if unknown:
-        raise UsageError(f"{source}: {where}: unknown field {unknown[0]!r}; the fields are "
-                         f"{', '.join(RESOURCE_FIELDS)}.")
+    _known_fields(v, RESOURCE_FIELDS, source, where)
     nproc = v.get("nproc", 1)
     if isinstance(nproc, bool) or not isinstance(nproc, int) or nproc < 1:
         raise UsageError(f"{source}: {where}.nproc must be an integer >= 1 (processes of a torchrun trial), "
