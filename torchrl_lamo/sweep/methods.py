@@ -55,12 +55,11 @@ class Method:
         return " ".join(self.entry or self.target)
 
 
-
-
 def _known_fields(mapping: dict, fields, source: str, where: str) -> None:
     unknown = sorted(set(mapping) - set(fields))
     if unknown:
         raise UsageError(f"{source}: {where}: unknown field {unknown[0]!r}; the fields are {', '.join(fields)}.")
+
 
 def method_table(v: Any, source: str, folder: Path) -> tuple[Path | None, dict[str, dict[str, Any]]]:
     """A grid's ``method_table:`` (a path relative to the grid's folder) and the table it names."""
