@@ -144,7 +144,7 @@ def test_finite_loss_explosion_is_flagged(data_env, tmp_path):
 
 
 # ====================================================================== in-process: what no flag produces
-def _trainer(tmp_path, evaluate, *, weight_decay=0.0, steps=2, extra=None, checkpoint_every=None):
+def _trainer(tmp_path, evaluate, *, weight_decay=0.0, steps=2, extra=None, checkpoint_every=None, resume=False):
     import torch
 
     from torchrl_lamo.trainer.loop import OfflineTrainer, StepOptions, TrainSchedule
@@ -153,12 +153,14 @@ def _trainer(tmp_path, evaluate, *, weight_decay=0.0, steps=2, extra=None, check
     model = torch.nn.Linear(3, 1)
     opt = torch.optim.AdamW(model.parameters(), lr=1e-3, weight_decay=weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: 1.0)
-    run = RunDir(tmp_path / "run")
+    run = RunDir(tmp_path / "run", resume=resume)
     trainer = OfflineTrainer(run=run, model=model, optimizer=opt, scheduler=sched, evaluate=evaluate,
                              header=lambda: {"config": {"name": "t"}},
                              schedule=TrainSchedule(steps=steps, eval_every=steps, checkpoint_every=checkpoint_every,
                                                     log_every=1),
                              options=StepOptions(batch_size=4), progress=False, name="t", extra_evaluate=extra)
+    if resume:
+        trainer.resume()
     return trainer, model, run
 
 
@@ -350,3 +352,34 @@ def test_write_error_names_the_reason(tmp_path):
         text = write_error_text(OSError(code, os.strerror(code), str(tmp_path / "results.json")), tmp_path, 7)
         assert text.startswith(f"cannot write {tmp_path / 'results.json'}: {reason};"), text
         assert "pick another --out" in text and "the previous checkpoint (step 7) is kept" in text, text
+
+
+def test_a_signal_during_the_save_before_an_evaluation_stops_before_it(tmp_path, monkeypatch):
+    """SIGINT while the checkpoint before the final evaluation is written: the save completes, the
+    run stops with that checkpoint (exit 130) and resume evaluates; it never plays the evaluation
+    and finishes as if no one had asked it to stop."""
+    import signal
+
+    from torchrl_lamo.trainer.config.entry import TrainingInterrupted
+
+    calls, sent = [], []
+    trainer, model, run = _trainer(tmp_path, lambda i: calls.append(i) or [_row(1.0)])
+    save = trainer._save
+
+    def save_with_a_signal():
+        with trainer.signals.saving():
+            if trainer.state.step == 2 and not sent:  # the save before the final evaluation
+                sent.append(trainer.signals.phase)
+                trainer.signals._on_signal(signal.SIGINT, None)  # what the handler does while saving
+            save()
+
+    monkeypatch.setattr(trainer, "_save", save_with_a_signal)
+    with pytest.raises(TrainingInterrupted, match=r"stopped at step 2/2, checkpoint saved") as info:
+        _train(trainer, model)
+    assert info.value.exit_code == 128 + signal.SIGINT and calls == [] and sent == ["saving"]
+    run.close()
+    res = strict_results(run.path)
+    assert res["status"] == "stopped" and res["evals"] == [], res
+    again, model, run = _trainer(tmp_path, lambda i: calls.append(i) or [_row(1.0)], resume=True)
+    res = _train(again, model)  # resume: no step left to train, the evaluation, then finished
+    assert len(calls) == 1 and res["status"] == "finished" and [e["step"] for e in res["evals"]] == [2], res

@@ -264,6 +264,9 @@ class OfflineTrainer:
     def _evaluate_and_save(self) -> None:
         st = self.state
         self._save()  # a signal during the evaluation then resumes from exactly here
+        # A signal recorded during that save stops here, not after an evaluation of minutes (or,
+        # at the last step, never: the run would finish as if no one had asked it to stop).
+        self._raise_if_signalled()
         self.signals.phase = "eval"
         t0 = time.perf_counter()
         rows = self.evaluate_fn(self.schedule.eval_round(st.step))
