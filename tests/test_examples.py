@@ -41,6 +41,8 @@ def _check_schema(res, out: Path, algorithm: str):
         assert key in cfg
     for pkg in ("torch", "torchrl", "transformers", "peft"):
         assert cfg["versions"][pkg]
+    src = cfg["source"]  # the suite runs from a checkout: the commit that ran, and whether it was changed
+    assert src is None or (len(src["git_commit"]) == 40 and isinstance(src["dirty"], bool)), src
     assert set(on_disk["params"]) >= {"total", "trainable", "backbone_trainable"}
     evals = on_disk["evals"]
     assert {e["step"] for e in evals} == {3, 6}
@@ -151,8 +153,8 @@ def test_saved_config_reproduces_the_run(data_root, lamo, tmp_path):
     again = lamo.main(["--config", str(tmp_path / "a" / "config.yaml"), "--out", str(tmp_path / "b"),
                        "--threads", "1", "--no-progress"])
     assert again["train_log"] == first["train_log"] and again["score"] == first["score"]
-    assert {k: v for k, v in again["config"].items() if k not in ("out", "config", "versions", "hardware")} == \
-        {k: v for k, v in first["config"].items() if k not in ("out", "config", "versions", "hardware")}
+    assert {k: v for k, v in again["config"].items() if k not in ("out", "config", "versions", "source", "hardware")} == \
+        {k: v for k, v in first["config"].items() if k not in ("out", "config", "versions", "source", "hardware")}
 
 
 def test_csv_and_tensorboard_loggers(data_root, lamo, tmp_path):
@@ -331,3 +333,28 @@ def test_a_run_does_not_depend_on_whether_its_data_existed(lamo, tmp_path, monke
     again = lamo.main(args + ["--out", str(tmp_path / "b")])
     assert first["dataset"]["generated_this_run"] and not again["dataset"]["generated_this_run"]
     assert again["train_log"] == first["train_log"] and again["score"] == first["score"]
+
+
+def test_source_revision_names_the_commit_and_any_change(tmp_path):
+    """results.json's config.source: the checkout's commit, dirty once its package code changes,
+    None outside a checkout."""
+    import subprocess
+
+    from torchrl_lamo._utils.runtime import source_revision
+
+    assert source_revision(tmp_path) is None  # not a checkout
+    (tmp_path / "torchrl_lamo").mkdir()
+    (tmp_path / "torchrl_lamo" / "a.py").write_text("x = 1\n")
+
+    def git(*args):
+        return subprocess.run(["git", "-C", str(tmp_path), *args], check=True, capture_output=True, text=True).stdout
+
+    git("init", "-q")
+    git("add", "-A")
+    git("-c", "user.email=t@t", "-c", "user.name=t", "commit", "-qm", "t")
+    head = git("rev-parse", "HEAD").strip()
+    assert source_revision(tmp_path) == {"git_commit": head, "dirty": False, "checkout": str(tmp_path)}
+    (tmp_path / "notes.txt").write_text("not code\n")  # untracked, outside the code: still clean
+    assert source_revision(tmp_path)["dirty"] is False
+    (tmp_path / "torchrl_lamo" / "a.py").write_text("x = 2\n")
+    assert source_revision(tmp_path)["dirty"] is True

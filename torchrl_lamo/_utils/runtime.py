@@ -8,7 +8,7 @@ import platform
 from collections.abc import Iterator
 from typing import Any
 
-__all__ = ["versions", "hardware", "resolve_device", "num_threads", "cuda_present"]
+__all__ = ["versions", "source_revision", "hardware", "resolve_device", "num_threads", "cuda_present"]
 
 _PACKAGES = ("torch", "torchrl", "tensordict", "transformers", "peft", "gymnasium", "mujoco", "minari", "numpy",
              "torchrl_lamo")
@@ -25,6 +25,31 @@ def versions() -> dict[str, str | None]:
         except md.PackageNotFoundError:
             out[pkg] = None
     return out
+
+
+def source_revision(root=None) -> dict[str, Any] | None:
+    """The git commit of the checkout this package is imported from, and whether its code differs
+    from that commit (``dirty``: a change under ``torchrl_lamo/`` or ``examples/``, committed or
+    not); ``None`` for an installed copy outside a checkout (its version says what ran), or when
+    git is absent or slow. A version number alone cannot tell two commits of a checkout apart.
+    ``root``: the checkout to read (default: the one holding this package)."""
+    import subprocess
+    from pathlib import Path
+
+    root = Path(root) if root is not None else Path(__file__).resolve().parents[2]
+    if not (root / ".git").exists() or not (root / "torchrl_lamo").is_dir():
+        return None
+
+    def git(*args: str) -> str:
+        return subprocess.run(["git", "-C", str(root), *args], capture_output=True, text=True, timeout=10,
+                              check=True).stdout.strip()
+
+    try:
+        commit = git("rev-parse", "HEAD")
+        changed = git("status", "--porcelain", "--untracked-files=no", "--", "torchrl_lamo", "examples")
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return {"git_commit": commit, "dirty": bool(changed), "checkout": str(root)}
 
 
 def hardware() -> dict[str, Any]:

@@ -5,6 +5,7 @@ loss and its loop body."""
 
 from __future__ import annotations
 
+import functools
 import sys
 import time
 from pathlib import Path
@@ -14,7 +15,7 @@ import torch
 
 from .._utils.distributed import init_distributed, kept_data_fingerprint, per_rank, rank_seed
 from .._utils.errors import UsageError
-from .._utils.runtime import hardware, resolve_device, versions
+from .._utils.runtime import hardware, resolve_device, source_revision, versions
 from .._utils.seeds import eval_episode_seed
 from ..envs.tasks import default_dataset, get_task
 from ..evaluation import Evaluator, parse_targets
@@ -268,6 +269,10 @@ class OfflineSession:
         self.print(f"FSDP: {len(units)} sharded units over {self.dist.world_size} processes")
         return module
 
+    @functools.cached_property
+    def _source(self) -> dict | None:
+        return source_revision()  # git, once per run: the header is written at every save
+
     def header(self, params: dict[str, int], extra: dict) -> dict:
         cfg = self.cfg
         return {
@@ -283,7 +288,7 @@ class OfflineSession:
                        "seeds": {"train": cfg.seed, "data_generation": cfg.data_seed,
                                  "eval_episode_seed_rule": "1e6*(seed+1) + round*episodes + j",
                                  "first_eval_episode_seed": eval_episode_seed(cfg.seed, 0, cfg.eval_episodes)},
-                       "versions": versions(), "hardware": hardware()},
+                       "versions": versions(), "source": self._source, "hardware": hardware()},
             "dataset": {**self.data.info(), **self.dataset_info},
             "params": params,
             **extra,
