@@ -211,3 +211,39 @@ def test_no_complete_episode_is_an_error(tmp_path, no_network):
     write_run(tmp_path / "dqn", {0: make_checkpoint(rng, [], tail=20, head=15)[0]})
     with pytest.raises(DatasetCorruptError, match="holds no complete episode"):
         load_dqn_replay("Breakout/1", tmp_path / "dqn")
+
+
+def test_the_trainers_dataset_flag_reads_dqn_replay_files(tmp_path, no_network):
+    """``--dataset dqn-replay:ROOT/<Game>/<run>[@C,...]`` in the trainers' data step: the same rows as
+    the Python bridge, the checkpoints chosen, the id recorded and pinned for --resume, and one-line
+    refusals for another game, a malformed value and a missing folder."""
+    from torchrl_lamo.envs import get_task
+    from torchrl_lamo.trainer.data import DataChangedError, DataMismatchError, load_offline_data
+
+    rng = np.random.default_rng(3)
+    arrays0, eps0 = make_checkpoint(rng, [40, 75], tail=30, head=11)
+    arrays1, eps1 = make_checkpoint(rng, [52, 9, 66])
+    write_run(tmp_path / "dqn", {0: arrays0, 1: arrays1})
+    kw = dict(ratio=1.0, seed=0, context_len=8, batch_size=4, progress=False)
+    breakout = get_task("breakout")
+    rb, info = load_offline_data(f"dqn-replay:{tmp_path}/dqn/Breakout/1", breakout, **kw)
+    ref = FrameReplayBuffer.from_dqn_replay("Breakout/1", tmp_path / "dqn", context_len=8, batch_size=4,
+                                            num_actions=4)
+    assert torch.equal(rb.storage_data["action"], ref.storage_data["action"])
+    assert rb.episode_lengths.tolist() == [len(a) for _, a, _ in eps0 + eps1]
+    assert info["resolved"] == rb.dataset_id == "dqn-replay/Breakout/1" and info["env_check"]["matches"]
+    assert rb.info()["dqn_replay"]["checkpoints"] == [0, 1] and rb.num_actions == 4
+    one, _ = load_offline_data(f"dqn-replay:{tmp_path}/dqn/Breakout/1@1", breakout, **kw)
+    assert one.episode_lengths.tolist() == [len(a) for _, a, _ in eps1]
+    with pytest.raises(DataChangedError, match="resuming would mix two datasets"):
+        load_offline_data(f"dqn-replay:{tmp_path}/dqn/Breakout/1", breakout, **kw,
+                          pinned={"resolved_id": "torchrl_lamo/breakout/medium-v0"}, run_path=tmp_path / "run")
+    with pytest.raises(DataMismatchError, match="holds Breakout data but --env is pong"):
+        load_offline_data(f"dqn-replay:{tmp_path}/dqn/Breakout/1", get_task("pong"), **kw)
+    for value, needle in ((f"dqn-replay:{tmp_path}/dqn/Breakout", "name the run folder"),
+                          (f"dqn-replay:{tmp_path}/dqn/Breakout/1@x", "must be integers"),
+                          (f"dqn-replay:{tmp_path}/none/Breakout/1", "does not exist"),
+                          (f"dqn-replay:{tmp_path}/dqn/Breakout/1@7", "are not in")):
+        with pytest.raises(UserError, match=needle) as err:
+            load_offline_data(value, breakout, **kw)
+        assert "\n" not in str(err.value), err.value

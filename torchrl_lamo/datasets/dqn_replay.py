@@ -39,7 +39,8 @@ import torch
 from .._utils.errors import UsageError
 from .errors import DatasetCorruptError, reason
 
-__all__ = ["DQNReplayError", "DQNReplaySource", "find_dqn_replay", "build_dqn_replay", "REQUIRED_ARRAYS"]
+__all__ = ["DQNReplayError", "DQNReplaySource", "DQNReplayName", "parse_dqn_replay_name", "find_dqn_replay",
+           "build_dqn_replay", "REQUIRED_ARRAYS", "DQN_REPLAY_PREFIX"]
 
 REQUIRED_ARRAYS = ("observation", "action", "reward", "terminal")
 _FILE = re.compile(r"^(?P<name>.+)_ckpt\.(?P<ckpt>\d+)\.gz$")
@@ -48,6 +49,44 @@ _CHUNK = 20_000  # rows read at a time (~140 MB of frames)
 
 class DQNReplayError(UsageError):
     """A DQN-replay root that is missing, or holds neither layout (the message says which files)."""
+
+
+DQN_REPLAY_PREFIX = "dqn-replay:"
+
+
+@dataclass(frozen=True)
+class DQNReplayName:
+    """``--dataset dqn-replay:ROOT/<Game>/<run>[@C1,C2,...]`` read: the ``dataset_id``
+    (``"Breakout/1"``), its ``root`` and the ``checkpoints`` to read (``None``: all)."""
+
+    dataset_id: str
+    root: Path
+    checkpoints: tuple[int, ...] | None
+
+
+def parse_dqn_replay_name(name) -> DQNReplayName | None:
+    """The DQN-replay dataset a ``--dataset`` value names, ``None`` for any other value.
+
+    ``dqn-replay:/data/dqn/Breakout/1`` reads every checkpoint of run 1 of Breakout under
+    ``/data/dqn``; ``dqn-replay:/data/dqn/Breakout/1@49,50`` reads checkpoints 49 and 50 only.
+    Raises :class:`DQNReplayError` for a malformed value (the message shows the form)."""
+    text = str(name)
+    if not text.startswith(DQN_REPLAY_PREFIX):
+        return None
+    form = "dqn-replay:ROOT/<Game>/<run>[@C1,C2], e.g. dqn-replay:/data/dqn/Breakout/1@49"
+    path, _, ckpts = text[len(DQN_REPLAY_PREFIX):].partition("@")
+    folder = Path(path).expanduser()
+    if len(folder.parts) < 3 or not folder.name.isdigit():
+        raise DQNReplayError(f"--dataset {text}: name the run folder, {form}")
+    checkpoints = None
+    if ckpts:
+        try:
+            checkpoints = tuple(sorted({int(c) for c in ckpts.split(",")}))
+        except ValueError:
+            raise DQNReplayError(f"--dataset {text}: the checkpoints after @ must be integers, {form}") from None
+        if any(c < 0 for c in checkpoints):
+            raise DQNReplayError(f"--dataset {text}: checkpoints are >= 0, {form}")
+    return DQNReplayName(f"{folder.parent.name}/{folder.name}", folder.parent.parent, checkpoints)
 
 
 @dataclass(frozen=True)

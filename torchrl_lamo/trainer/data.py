@@ -20,8 +20,10 @@ import json
 
 from .._utils.errors import UsageError
 from ..datasets import LaMoReplayBuffer
+from ..datasets.dqn_replay import parse_dqn_replay_name
 from ..datasets.fingerprint import data_fingerprint
-from ..datasets.frame_buffer import FrameReplayBuffer
+from ..datasets.frame_buffer import FrameReplayBuffer, load_dqn_replay
+from ..datasets.resolve import ResolvedDataset
 from ..data_making.ensure import ensure_dataset
 from ..envs.tasks import Task, get_task
 
@@ -57,14 +59,21 @@ def load_offline_data(dataset: str, task: Task, *, ratio: float, seed: int, cont
         dtask = None  # a path or Minari id: its task is checked after loading
     if dtask is not None and dtask.name != task.name:
         raise UsageError(f"--dataset {dataset} is a {dtask.name} dataset but --env is {task.name}; make them match.")
-    resolved, generated, gen_time = ensure_dataset(dataset, task=task, generate_transitions=generate_transitions,
-                                                   data_seed=data_seed, progress=progress)
+    dqn = parse_dqn_replay_name(dataset)
+    if dqn is not None:
+        resolved, source, env_check = _dqn_replay_data(dqn, dataset, task)
+        generated, gen_time = False, 0.0
+    else:
+        resolved, generated, gen_time = ensure_dataset(dataset, task=task, generate_transitions=generate_transitions,
+                                                       data_seed=data_seed, progress=progress)
+        source = resolved
     if pinned:  # the id is compared before any data is read
         _check_same_id(pinned, resolved, dataset, run_path)
-    env_check = _check_recorded_env(resolved, dataset, task)
+    if dqn is None:
+        env_check = _check_recorded_env(resolved, dataset, task)
     # Atari: single frames stacked at sampling time (FrameReplayBuffer, torchrl_lamo/datasets/frame_buffer.py)
     buffer_cls = FrameReplayBuffer if task.is_atari else LaMoReplayBuffer
-    rb = buffer_cls(resolved, ratio=ratio, seed=seed, context_len=context_len, batch_size=batch_size,
+    rb = buffer_cls(source, ratio=ratio, seed=seed, context_len=context_len, batch_size=batch_size,
                     allow_download=generate_transitions is None, heldout_episodes=heldout_episodes,
                     heldout_segments=heldout_segments)
     if rb.task is not None and rb.task.name != task.name:
@@ -84,6 +93,21 @@ def load_offline_data(dataset: str, task: Task, *, ratio: float, seed: int, cont
                         f"was recorded on {task.env_id}.")
         env_check["note"] = info["note"]
     return rb, info
+
+
+def _dqn_replay_data(dqn, dataset: str, task: Task):
+    """``--dataset dqn-replay:ROOT/<Game>/<run>[@C,...]``: the frame dataset of those files (read
+    through TorchRL's ``AtariDQNExperienceReplay``, never the network), its id for the resume check
+    and what was checked: the files' game must be ``--env``'s."""
+    game = dqn.dataset_id.split("/")[0].lower()
+    if not task.is_atari or game != task.name:
+        raise DataMismatchError(f"--dataset {dataset} holds {dqn.dataset_id.split('/')[0]} data but --env is "
+                                f"{task.name}; pass --env {game} or that game's DQN-replay run folder.")
+    frames = load_dqn_replay(dqn.dataset_id, dqn.root, dqn.checkpoints, num_actions=env_dims(task.env_id)[1])
+    resolved = ResolvedDataset(dqn.root / dqn.dataset_id, frames.dataset_id, task, "dqn-replay")
+    check = {"recorded_env_id": None, "task_env_id": task.env_id, "matches": True,
+             "by": f"the DQN-replay game name ({dqn.dataset_id})"}
+    return resolved, frames, check
 
 
 # ---------------------------------------------------------------------- env and dimensions

@@ -29,7 +29,9 @@ class BaseConfig:
     env: str = field(default="hopper", metadata={
         "help": "task: hopper, halfcheetah, walker2d (MuJoCo), reacher2d, kitchen-complete / -partial / -mixed, "
                 "breakout, qbert, pong (Atari)"})
-    dataset: str | None = field(default=None, metadata={"help": "dataset name, Minari id or path (default <env>-medium)"})
+    dataset: str | None = field(default=None, metadata={
+        "help": "dataset name, Minari id or path (default <env>-medium); Atari DQN-replay files: "
+                "dqn-replay:ROOT/<Game>/<run>[@checkpoints]"})
     ratio: float = field(default=1.0, metadata={"help": "fraction of whole trajectories kept, in (0, 1]"})
     seed: int = field(default=0, metadata={"help": "seed of subsampling, sampler, init, dropout and eval episodes"})
     generate_transitions: int | None = field(
