@@ -278,6 +278,36 @@ def test_sac_behaviour_training_resumes_and_writes_card(tmp_path):
     assert [int(float(r.split(",")[0])) for r in evals] == [e["frames"] for e in card["eval_history"]]
 
 
+def test_sac_interrupt_saves_then_stops_with_the_signals_code(tmp_path, monkeypatch):
+    """SIGINT during behaviour-policy training: the checkpoint is written and train_policy raises
+    (exit 130 from the command line), never returns as if it had finished; the same call resumes."""
+    import os
+    import signal
+
+    from torchrl_lamo.data_making import sac
+    from torchrl_lamo.datasets.errors import GenerationInterrupted
+
+    kw = dict(init_random_frames=50, frames_per_batch=50, eval_every=1000, eval_every_near=1000, eval_episodes=2,
+              confirm_episodes=2, workdir=tmp_path / "work", out_dir=tmp_path / "out", save_every=1000, batch_size=32)
+    update = sac._SACRun.update
+
+    def update_then_signal(self, n):
+        out = update(self, n)
+        if self.state["frames"] == 100:
+            os.kill(os.getpid(), signal.SIGINT)  # the handler sets the stop flag; the loop saves and stops
+        return out
+
+    monkeypatch.setattr(sac._SACRun, "update", update_then_signal)
+    with pytest.raises(GenerationInterrupted, match="stopped by SIGINT at 100 env steps, checkpoint saved") as err:
+        sac.train_policy("hopper", steps=300, band=(1e8, 1e9), **kw)
+    assert err.value.exit_code == 130
+    state = torch.load(tmp_path / "work" / "checkpoint.pt", weights_only=True)
+    assert state["state"]["frames"] == 100
+    monkeypatch.undo()
+    r = sac.train_policy("hopper", steps=200, band=(1e8, 1e9), **kw)  # resumes from 100
+    assert r["done"] is False and r["frames"] == 200
+
+
 def test_sac_corrupt_checkpoint_clear_error_nothing_deleted(tmp_path):
     from torchrl_lamo.data_making.sac import train_policy
 

@@ -83,7 +83,7 @@ def main(argv=None) -> int:
         code = getattr(err, "exit_code", 130)
         what = "SIGINT" if code == 130 else "SIGTERM" if code == 143 else f"signal {code - 128}"
         if args.cmd != "generate":
-            print(f"interrupted ({what}).", file=sys.stderr)
+            print(f"interrupted ({what}){': ' + str(err) if str(err) else '.'}", file=sys.stderr)
         elif "path" in state:
             print(f"interrupted ({what}) after the dataset was complete: {state['path']} is in place "
                   "(`python -m torchrl_lamo.datasets info` on it shows its summary).", file=sys.stderr)

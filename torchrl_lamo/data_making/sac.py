@@ -278,10 +278,10 @@ class _SACRun:
         from .._utils.loggers import make_logger
 
         cfg, state, task = self.cfg, self.state, self.task
-        stop = {"flag": False}
+        stop = {"flag": False, "signum": None}
 
         def _handler(signum, frame):
-            stop["flag"] = True
+            stop["flag"], stop["signum"] = True, signum
 
         old_handlers = {s: signal.signal(s, _handler) for s in (signal.SIGTERM, signal.SIGINT)}
         collector = Collector(self.env, self.actor, frames_per_batch=cfg.frames_per_batch,
@@ -331,6 +331,15 @@ class _SACRun:
             collector.shutdown()
             for s, h in old_handlers.items():
                 signal.signal(s, h)
+        if stop["flag"] and not state.get("done"):
+            # The checkpoint is on disk: stop with the signal's exit code, never as a finished command
+            # (a script chaining train-policy and generate must not go on as if the policy existed).
+            from ..datasets.errors import GenerationInterrupted
+
+            name = signal.Signals(stop["signum"]).name
+            raise GenerationInterrupted(f"train-policy stopped by {name} at {state['frames']} env steps, checkpoint "
+                                        f"saved in {self.workdir}; run the same command again to continue",
+                                        128 + stop["signum"])
         return result or {"frames": state["frames"], "done": False,
                           "last_eval": state["evals"][-1] if state["evals"] else None}
 
