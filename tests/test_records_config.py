@@ -254,3 +254,19 @@ def test_a_finished_run_folder_with_another_config_is_kept_and_named(tmp_path, c
     assert line.startswith("[sweep] run folder of tiny hopper r=1 s=0 finished with another config than the grid "
                            "gives now (steps 400 -> 1500); kept and counted as finished: move ")
     assert line.endswith("aside (or set another out) to run it again")
+
+
+def test_a_record_made_under_another_sampling_scheme_is_stale():
+    """No flag sets the data sampling scheme (it is the task's): a Breakout record made before the
+    Atari scheme (no ``dataset.sampling``, i.e. lamo-mujoco) is another experiment than the cell runs
+    now; a MuJoCo record without the field is the same one."""
+    from torchrl_lamo.sweep.grid import Cell
+    from torchrl_lamo.sweep.records import behaviour_diff
+
+    breakout, hopper = Cell("lamo", "breakout", 1.0, 0), Cell("lamo", "hopper", 0.01, 0)
+    old = {"dataset": {"dataset_id": "x"}}  # made before buffers recorded their scheme
+    assert behaviour_diff(old, breakout) == [("sampling", "lamo-mujoco", "lamo-atari")]
+    assert behaviour_diff(old, hopper) == []
+    assert behaviour_diff({"dataset": {"sampling": "lamo-atari"}}, breakout) == []
+    assert behaviour_diff({"dataset": {"sampling": "lamo-atari"}}, hopper) == [("sampling", "lamo-atari", "lamo-mujoco")]
+    assert behaviour_diff({}, breakout) == []  # no dataset section: nothing to compare

@@ -14,7 +14,9 @@ both
   preset < flags, so a changed preset counts) equals the record's ``results.config`` over the
   fields that define the experiment (:func:`config_diff`: not the session options, the run
   folder or ``--config``/``--resume``/``--overwrite``; a field the record lacks matches when
-  it holds its default now; what only the record has, versions, hardware, is ignored).
+  it holds its default now; what only the record has, versions, hardware, is ignored), and
+* what the code does now that no flag sets agrees with the record (:func:`behaviour_diff`: the
+  task's data sampling scheme).
 
 A record that does not match is stale: the sweep says so in one line, runs the cell again and
 replaces the record when the new run finishes; ``--collect`` does not read it. The configs are
@@ -290,11 +292,33 @@ def stale_run_note(grid: Grid, cell: Cell) -> str | None:
     now = _config_now(grid, cell)
     if "error" in now:
         return None  # the cell's record (if any) reports it; a run folder is not judged on an error
-    diff = config_diff(now["config"], res["config"], now.get("defaults"))
+    diff = config_diff(now["config"], res["config"], now.get("defaults")) + behaviour_diff(res, cell)
     if not diff:
         return None
     return (f"[sweep] run folder of {cell.label()} finished with another config than the grid gives now ({_diff_text(diff)});"
             f" kept and counted as finished: move {grid.run_dir(cell)} aside (or set another out) to run it again")
+
+
+# Before the buffers recorded their sampling scheme, every task was sampled by this one.
+_SAMPLING_BEFORE_IT_WAS_RECORDED = "lamo-mujoco"
+
+
+def behaviour_diff(results: dict[str, Any], cell: Cell) -> list[tuple[str, Any, Any]]:
+    """What the code does now that no flag shows and a record cannot match by its config: the data
+    sampling scheme is the task's (``Task.sampling``, e.g. ``lamo-atari`` for Breakout since the
+    Atari scheme came), so a record made under another (or before schemes were recorded: then
+    ``lamo-mujoco``) is another experiment; ``(field, recorded, now)`` as :func:`config_diff`."""
+    from ..envs.tasks import get_task
+
+    data = results.get("dataset")
+    if not isinstance(data, dict):
+        return []  # a results.json without a dataset section: nothing to compare
+    try:
+        now = get_task(cell.task).sampling
+    except ValueError:
+        return []
+    was = data.get("sampling", _SAMPLING_BEFORE_IT_WAS_RECORDED)
+    return [] if was == now else [("sampling", was, now)]
 
 
 def _say_once(grid: Grid, cell: Cell, line: str) -> None:
@@ -319,6 +343,7 @@ def read_record(grid: Grid, cell: Cell) -> dict[str, Any] | None:
         return None
     recorded = rec["results"].get("config")
     diff = config_diff(now["config"], recorded if isinstance(recorded, dict) else {}, now.get("defaults"))
+    diff += behaviour_diff(rec["results"], cell)
     if diff:
         _say_once(grid, cell, f"[sweep] record of {cell.label()} is stale: {_diff_text(diff)}; the cell runs again")
         return None
