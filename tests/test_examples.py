@@ -356,5 +356,8 @@ def test_source_revision_names_the_commit_and_any_change(tmp_path):
     assert source_revision(tmp_path) == {"git_commit": head, "dirty": False, "checkout": str(tmp_path)}
     (tmp_path / "notes.txt").write_text("not code\n")  # untracked, outside the code: still clean
     assert source_revision(tmp_path)["dirty"] is False
+    (tmp_path / "torchrl_lamo" / "b.py").write_text("y = 1\n")  # a new module, not yet committed
+    assert source_revision(tmp_path)["dirty"] is True
+    (tmp_path / "torchrl_lamo" / "b.py").unlink()
     (tmp_path / "torchrl_lamo" / "a.py").write_text("x = 2\n")
     assert source_revision(tmp_path)["dirty"] is True

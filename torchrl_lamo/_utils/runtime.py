@@ -46,7 +46,7 @@ def source_revision(root=None) -> dict[str, Any] | None:
 
     try:
         commit = git("rev-parse", "HEAD")
-        changed = git("status", "--porcelain", "--untracked-files=no", "--", "torchrl_lamo", "examples")
+        changed = git("status", "--porcelain", "--", "torchrl_lamo", "examples")  # new files count too
     except (OSError, subprocess.SubprocessError):
         return None
     return {"git_commit": commit, "dirty": bool(changed), "checkout": str(root)}
