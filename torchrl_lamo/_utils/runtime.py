@@ -29,8 +29,8 @@ def versions() -> dict[str, str | None]:
 
 def source_revision(root=None) -> dict[str, Any] | None:
     """The git commit of the checkout this package is imported from, and whether its code differs
-    from that commit (``dirty``: a change under ``torchrl_lamo/`` or ``examples/``, committed or
-    not); ``None`` for an installed copy outside a checkout (its version says what ran), or when
+    from that commit (``dirty``: an uncommitted change under ``torchrl_lamo/`` or ``examples/``, new
+    files included); ``None`` for an installed copy outside a checkout (its version says what ran), or when
     git is absent or slow. A version number alone cannot tell two commits of a checkout apart.
     ``root``: the checkout to read (default: the one holding this package)."""
     import subprocess
