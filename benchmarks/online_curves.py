@@ -1,6 +1,7 @@
 """Online fine-tuning table of a grid (issue 27, item 4): per method and task, the score after the
-offline phase (online env step 0), the score after the last online evaluation, the gain between
-them, and the score curve over online env steps; each as the mean over seeds with rliable's
+offline phase (online env step 0), the final score (the run's ``score``: the paper's protocol, the
+mean of the evaluations in the last window of the run, ``score_detail.window_start_step`` on), the
+gain between them, the last evaluation alone, and the score curve over online env steps; each as the mean over seeds with rliable's
 stratified bootstrap interval, and LaMo minus each other method paired by seed (exact permutation
 test, Holm over the table's family). The question it answers: does the pre-trained LM fine-tune
 faster online than the same model from random weights, and than TorchRL's online DT?
@@ -51,11 +52,16 @@ def score_curve(results: dict[str, Any]) -> dict[int, float]:
 def tables(records: list[dict[str, Any]]) -> dict[str, Any]:
     """Curves, offline / final / gain summaries and the collection speed of every method and task."""
     curves: dict[tuple[str, str], dict[int, dict[int, float]]] = {}
+    scores: dict[tuple[str, str], dict[int, dict[int, float]]] = {}
     speed: dict[tuple[str, str], list[float]] = {}
     for rec in records:
         curve = score_curve(rec["results"])
         if curve:
             curves.setdefault((rec["method"], rec["task"]), {})[int(rec["seed"])] = curve
+            score = rec["results"].get("score")
+            if isinstance(score, (int, float)) and math.isfinite(score) and 0 in curve:
+                scores.setdefault((rec["method"], rec["task"]), {})[int(rec["seed"])] = {0: float(score),
+                                                                                         1: float(score) - curve[0]}
         sps = (rec["results"].get("online") or {}).get("env_steps_per_s")
         if isinstance(sps, (int, float)):
             speed.setdefault((rec["method"], rec["task"]), []).append(float(sps))
@@ -64,12 +70,15 @@ def tables(records: list[dict[str, Any]]) -> dict[str, Any]:
         return {k: {sd: {0: v} for sd, c in by_seed.items() if (v := pick(c)) is not None}
                 for k, by_seed in curves.items()}
 
+    def of_score(i: int) -> dict[tuple[str, str], dict[int, dict[int, float]]]:
+        return {k: {sd: {0: v[i]} for sd, v in by_seed.items()} for k, by_seed in scores.items()}
+
     offline = at(lambda c: c.get(0))
-    final = at(lambda c: c[max(c)] if max(c) > 0 else None)
-    gain = at(lambda c: c[max(c)] - c[0] if 0 in c and max(c) > 0 else None)
-    out = {"curves": summarise(curves, reference=REFERENCE, labels=LABELS)}
+    last = at(lambda c: c[max(c)] if max(c) > 0 else None)
+    out = {"curves": summarise(curves, reference=REFERENCE, labels=LABELS),
+           "last": summarise(last, reference=REFERENCE, labels=LABELS)}
     family = []
-    for name, part in (("offline", offline), ("final", final), ("gain", gain)):
+    for name, part in (("offline", offline), ("final", of_score(0)), ("gain", of_score(1))):
         out[name] = summarise(part, reference=REFERENCE, labels=LABELS)
         family += [c for t in out[name]["tasks"].values() for c in t["comparisons"]] if name != "offline" else []
     # One family: the final-score and gain comparisons of every task (the offline row is context).
@@ -88,18 +97,21 @@ def _cell(f: dict[str, Any]) -> str:
 def write_markdown(summary: dict[str, Any], path: Path, note: str) -> None:
     lines = ["# Online fine-tuning: score after the offline phase and after N online env steps", "", note, "",
              f"D4RL-normalised score, mean over seeds [{100 * BOOTSTRAP['level']:g}% bootstrap interval] (rliable, "
-             f"{BOOTSTRAP['reps']:,} resamples, seed {BOOTSTRAP['seed']}); gain = final minus offline, per seed.", ""]
+             f"{BOOTSTRAP['reps']:,} resamples, seed {BOOTSTRAP['seed']}). Final: the run's `score`, the mean of "
+             "its evaluations in the last window (the paper's protocol, as every offline table); gain = final minus "
+             "offline, per seed; last evaluation: the one at the last online step alone (3 episodes, noisier).", ""]
     for task, t in summary["curves"]["tasks"].items():
-        lines += [f"## {task}", "", "| method | offline (online step 0) | final | online env steps | gain | "
-                  "collection env steps/s | final per seed |", "|---|---|---|---|---|---|---|"]
+        lines += [f"## {task}", "", "| method | offline (online step 0) | final (last-window mean) | gain | "
+                  "last evaluation | online env steps | collection env steps/s | final per seed |",
+                  "|---|---|---|---|---|---|---|---|"]
         for m in t["methods"]:
-            off, fin, gain = (summary[k]["tasks"].get(task, {}).get("final", {}).get(m, {})
-                              for k in ("offline", "final", "gain"))
+            off, fin, gain, last = (summary[k]["tasks"].get(task, {}).get("final", {}).get(m, {})
+                                    for k in ("offline", "final", "gain", "last"))
             per = ", ".join(f"{s}: {v:.1f}" for s, v in fin.get("by_seed", {}).items())
             steps = ", ".join(str(s) for s in summary["final_online_env_steps"].get(f"{m}/{task}", []))
             sps = summary["env_steps_per_s"].get(f"{m}/{task}")
-            lines.append(f"| {LABELS.get(m, m)} | {_cell(off)} | {_cell(fin)} | {steps} | {_cell(gain)} | "
-                         f"{_fmt(sps, '.1f')} | {per} |")
+            lines.append(f"| {LABELS.get(m, m)} | {_cell(off)} | {_cell(fin)} | {_cell(gain)} | {_cell(last)} | "
+                         f"{steps} | {_fmt(sps, '.1f')} | {per} |")
         steps = sorted({st for c in t["curves"].values() for st in c})
         lines += ["", "Curve (mean over the seeds that reached each online env step):", "",
                   "| method | " + " | ".join(str(st) for st in steps) + " |", "|---" * (len(steps) + 1) + "|"]

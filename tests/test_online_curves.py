@@ -32,8 +32,10 @@ def _score(method, seed, steps):
 
 def _record(method, seed, steps=(0, 1000, 2000)):
     scores = [{"step": 10 + s, "online_env_steps": s, "score": _score(method, seed, s)} for s in steps]
+    window = [r["score"] for r in scores if r["online_env_steps"] >= 1000]  # the run's score: a window mean
     return {"method": method, "task": "hopper", "seed": seed,
-            "results": {"finished": True, "online": {"scores": scores, "env_steps_per_s": 30.0 + seed}}}
+            "results": {"finished": True, "score": sum(window) / len(window),
+                        "online": {"scores": scores, "env_steps_per_s": 30.0 + seed}}}
 
 
 def test_offline_final_gain_and_tests_match_a_direct_computation(oc, tmp_path):
@@ -43,12 +45,15 @@ def test_offline_final_gain_and_tests_match_a_direct_computation(oc, tmp_path):
     off = out["offline"]["tasks"]["hopper"]["final"]
     fin = out["final"]["tasks"]["hopper"]["final"]
     gain = out["gain"]["tasks"]["hopper"]["final"]
+    last = out["last"]["tasks"]["hopper"]["final"]
     for m in BASE:
         assert off[m]["value"] == pytest.approx(np.mean([_score(m, s, 0) for s in range(3)]))
-        assert fin[m]["value"] == pytest.approx(np.mean([_score(m, s, 2000) for s in range(3)]))  # the NaN left out
-        assert gain[m]["by_seed"] == pytest.approx({s: 2.0 * SLOPE[m] for s in range(3)})
+        assert last[m]["value"] == pytest.approx(np.mean([_score(m, s, 2000) for s in range(3)]))  # the NaN left out
+        window = [np.mean([_score(m, s, 1000), _score(m, s, 2000)]) for s in range(3)]
+        assert fin[m]["value"] == pytest.approx(np.mean(window))  # the run's score
+        assert gain[m]["by_seed"] == pytest.approx({s: 1.5 * SLOPE[m] for s in range(3)})
     comps = {c["other"]: c for c in out["gain"]["tasks"]["hopper"]["comparisons"]}
-    assert comps["online-torchrl-odt"]["diff"] == pytest.approx(2 * (4.0 - 0.5))
+    assert comps["online-torchrl-odt"]["diff"] == pytest.approx(1.5 * (4.0 - 0.5))
     assert comps["online-torchrl-odt"]["p"] == pytest.approx(0.25)  # 3 equal positive pairs: 2 / 2^3
     assert comps["online-torchrl-odt"]["holm_family"] == 4  # final and gain, two others each
     assert out["env_steps_per_s"]["online-lamo/hopper"] == pytest.approx(31.0)
