@@ -235,9 +235,16 @@ def test_the_trainers_dataset_flag_reads_dqn_replay_files(tmp_path, no_network):
     assert rb.info()["dqn_replay"]["checkpoints"] == [0, 1] and rb.num_actions == 4
     one, _ = load_offline_data(f"dqn-replay:{tmp_path}/dqn/Breakout/1@1", breakout, **kw)
     assert one.episode_lengths.tolist() == [len(a) for _, a, _ in eps1]
-    with pytest.raises(DataChangedError, match="resuming would mix two datasets"):
-        load_offline_data(f"dqn-replay:{tmp_path}/dqn/Breakout/1", breakout, **kw,
-                          pinned={"resolved_id": "torchrl_lamo/breakout/medium-v0"}, run_path=tmp_path / "run")
+    import torchrl_lamo.trainer.data as data_step
+
+    def never(*a, **k):
+        raise AssertionError("the files were converted before the resume check")
+
+    with pytest.MonkeyPatch.context() as mp:  # the id is compared before any conversion
+        mp.setattr(data_step, "load_dqn_replay", never)
+        with pytest.raises(DataChangedError, match="resuming would mix two datasets"):
+            load_offline_data(f"dqn-replay:{tmp_path}/dqn/Breakout/1", breakout, **kw,
+                              pinned={"resolved_id": "torchrl_lamo/breakout/medium-v0"}, run_path=tmp_path / "run")
     with pytest.raises(DataMismatchError, match="holds Breakout data but --env is pong"):
         load_offline_data(f"dqn-replay:{tmp_path}/dqn/Breakout/1", get_task("pong"), **kw)
     for value, needle in ((f"dqn-replay:{tmp_path}/dqn/Breakout", "name the run folder"),

@@ -39,7 +39,8 @@ import torch
 from .._utils.errors import UsageError
 from .errors import DatasetCorruptError, reason
 
-__all__ = ["DQNReplayError", "DQNReplaySource", "DQNReplayName", "parse_dqn_replay_name", "find_dqn_replay",
+__all__ = ["DQNReplayError", "DQNReplaySource", "DQNReplayName", "parse_dqn_replay_name", "frame_dataset_id",
+           "find_dqn_replay",
            "build_dqn_replay", "REQUIRED_ARRAYS", "DQN_REPLAY_PREFIX"]
 
 REQUIRED_ARRAYS = ("observation", "action", "reward", "terminal")
@@ -62,6 +63,12 @@ class DQNReplayName:
     dataset_id: str
     root: Path
     checkpoints: tuple[int, ...] | None
+
+
+def frame_dataset_id(dataset_id: str) -> str:
+    """The id of the frame dataset made of DQN-replay run ``dataset_id`` (``"Breakout/1"`` ->
+    ``"dqn-replay/Breakout/1"``): what buffers, results and the resume check name it."""
+    return f"dqn-replay/{dataset_id}"
 
 
 def parse_dqn_replay_name(name) -> DQNReplayName | None:

@@ -24,8 +24,6 @@ The gather is one ``index_select`` over the memory-mapped frames.
 """
 from __future__ import annotations
 
-import json
-import os
 import warnings
 from pathlib import Path
 
@@ -38,7 +36,7 @@ from .._utils.paths import cache_root
 from ..envs.tasks import TASKS, Task, get_task
 from ._staging import move_into_place, remove_stale_staging, staging_dir
 from .buffer import LaMoReplayBuffer, check_sampling
-from .dqn_replay import build_dqn_replay, find_dqn_replay
+from .dqn_replay import build_dqn_replay, find_dqn_replay, frame_dataset_id
 from .episodes import episode_column, returns_to_go
 from .errors import DatasetCorruptError, InvalidDataError, read_json, reason
 from .loader import _fingerprint, _regenerate_hint, open_minari
@@ -192,7 +190,7 @@ def load_dqn_replay(dataset_id: str, root, checkpoints=None, num_actions: int | 
     source = find_dqn_replay(dataset_id, root, checkpoints)
     game = dataset_id.split("/")[0].lower()
     task = get_task(game) if game in TASKS else None
-    name = f"dqn-replay/{dataset_id}"
+    name = frame_dataset_id(dataset_id)
     target = cache_root() / "frames" / name.replace("/", "__") / source.key(f"frames-v{_VERSION}-dqn{num_actions}")
 
     def build(tmp: Path) -> dict:

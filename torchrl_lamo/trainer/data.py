@@ -20,7 +20,7 @@ import json
 
 from .._utils.errors import UsageError
 from ..datasets import LaMoReplayBuffer
-from ..datasets.dqn_replay import parse_dqn_replay_name
+from ..datasets.dqn_replay import frame_dataset_id, parse_dqn_replay_name
 from ..datasets.fingerprint import data_fingerprint
 from ..datasets.frame_buffer import FrameReplayBuffer, load_dqn_replay
 from ..datasets.resolve import ResolvedDataset
@@ -61,16 +61,18 @@ def load_offline_data(dataset: str, task: Task, *, ratio: float, seed: int, cont
         raise UsageError(f"--dataset {dataset} is a {dtask.name} dataset but --env is {task.name}; make them match.")
     dqn = parse_dqn_replay_name(dataset)
     if dqn is not None:
-        resolved, source, env_check = _dqn_replay_data(dqn, dataset, task)
-        generated, gen_time = False, 0.0
+        resolved, generated, gen_time = _dqn_replay_resolved(dqn, dataset, task), False, 0.0
     else:
         resolved, generated, gen_time = ensure_dataset(dataset, task=task, generate_transitions=generate_transitions,
                                                        data_seed=data_seed, progress=progress)
-        source = resolved
-    if pinned:  # the id is compared before any data is read
+    if pinned:  # the id is compared before any data is read (or, for DQN-replay files, converted)
         _check_same_id(pinned, resolved, dataset, run_path)
-    if dqn is None:
-        env_check = _check_recorded_env(resolved, dataset, task)
+    if dqn is not None:
+        source = load_dqn_replay(dqn.dataset_id, dqn.root, dqn.checkpoints, num_actions=env_dims(task.env_id)[1])
+        env_check = {"recorded_env_id": None, "task_env_id": task.env_id, "matches": True,
+                     "by": f"the DQN-replay game name ({dqn.dataset_id})"}
+    else:
+        source, env_check = resolved, _check_recorded_env(resolved, dataset, task)
     # Atari: single frames stacked at sampling time (FrameReplayBuffer, torchrl_lamo/datasets/frame_buffer.py)
     buffer_cls = FrameReplayBuffer if task.is_atari else LaMoReplayBuffer
     rb = buffer_cls(source, ratio=ratio, seed=seed, context_len=context_len, batch_size=batch_size,
@@ -95,19 +97,15 @@ def load_offline_data(dataset: str, task: Task, *, ratio: float, seed: int, cont
     return rb, info
 
 
-def _dqn_replay_data(dqn, dataset: str, task: Task):
-    """``--dataset dqn-replay:ROOT/<Game>/<run>[@C,...]``: the frame dataset of those files (read
-    through TorchRL's ``AtariDQNExperienceReplay``, never the network), its id for the resume check
-    and what was checked: the files' game must be ``--env``'s."""
+def _dqn_replay_resolved(dqn, dataset: str, task: Task) -> ResolvedDataset:
+    """``--dataset dqn-replay:ROOT/<Game>/<run>[@C,...]``: where its files are and the id the frame
+    dataset of them gets (:func:`~torchrl_lamo.datasets.load_dqn_replay`, read through TorchRL's
+    ``AtariDQNExperienceReplay``, never the network), once the files' game is ``--env``'s."""
     game = dqn.dataset_id.split("/")[0].lower()
     if not task.is_atari or game != task.name:
         raise DataMismatchError(f"--dataset {dataset} holds {dqn.dataset_id.split('/')[0]} data but --env is "
                                 f"{task.name}; pass --env {game} or that game's DQN-replay run folder.")
-    frames = load_dqn_replay(dqn.dataset_id, dqn.root, dqn.checkpoints, num_actions=env_dims(task.env_id)[1])
-    resolved = ResolvedDataset(dqn.root / dqn.dataset_id, frames.dataset_id, task, "dqn-replay")
-    check = {"recorded_env_id": None, "task_env_id": task.env_id, "matches": True,
-             "by": f"the DQN-replay game name ({dqn.dataset_id})"}
-    return resolved, frames, check
+    return ResolvedDataset(dqn.root / dqn.dataset_id, frame_dataset_id(dqn.dataset_id), task, "dqn-replay")
 
 
 # ---------------------------------------------------------------------- env and dimensions
