@@ -207,17 +207,22 @@ def main(argv: list[str] | None = None) -> int:
     if not recs:
         print(f"error: no finished cell of {args.grid} holds a held-out loss; run the sweep first.", file=sys.stderr)
         return 2
-    summary = summarise(curves_from_records(recs))
+    publish(summarise(curves_from_records(recs)), args, recs, missing, write_markdown, plot)
+    return 0
+
+
+def publish(summary: dict[str, Any], args, recs: list, missing: list[str], markdown, plotter) -> None:
+    """Where the summary came from (grid, cells read and missing), then ``<out-prefix>.{json,md,png}``
+    written atomically by ``markdown`` and ``plotter`` (this script's, or benchmarks/online_curves.py's)."""
     summary.update(grid=str(args.grid.resolve().relative_to(ROOT)), cells_read=len(recs), cells_missing=missing,
                    source="run folders" if args.run_folders else "records")
     note = (f"Grid `{summary['grid']}`, {len(recs)} finished cells ({summary['source']})"
             + (f"; not finished or stale: {', '.join(missing)}" if missing else "") + ".")
     summary["note"] = note
     atomic_write_json(args.out_prefix.with_suffix(".json"), json.loads(json.dumps(summary, default=str)))
-    write_markdown(summary, args.out_prefix.with_suffix(".md"), note)
-    plot(summary, args.out_prefix.with_suffix(".png"), f"{summary['grid']}: mean over seeds, 95% bootstrap interval")
+    markdown(summary, args.out_prefix.with_suffix(".md"), note)
+    plotter(summary, args.out_prefix.with_suffix(".png"), f"{summary['grid']}: mean over seeds, 95% bootstrap interval")
     print(f"wrote {args.out_prefix}.{{json,md,png}} ({len(recs)} cells, {len(missing)} missing)")
-    return 0
 
 
 if __name__ == "__main__":

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import io
-import json
 import math
 import sys
 from pathlib import Path
@@ -28,10 +27,10 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from heldout_curves import BOOTSTRAP, _fmt, load_records, summarise  # noqa: E402
+from heldout_curves import BOOTSTRAP, _fmt, load_records, publish, summarise  # noqa: E402
 
 from torchrl_lamo.sweep.table import holm  # noqa: E402
-from torchrl_lamo.utils import atomic_write_bytes, atomic_write_json  # noqa: E402
+from torchrl_lamo.utils import atomic_write_bytes  # noqa: E402
 
 REFERENCE = "online-lamo"
 LABELS = {"online-lamo": "LaMo", "online-lamo-no-pretrain": "LaMo w/o pre-training",
@@ -168,16 +167,7 @@ def main(argv: list[str] | None = None) -> int:
     if not recs:
         print(f"error: no finished cell of {args.grid}; run the sweep first (its docstring).", file=sys.stderr)
         return 2
-    summary = tables(recs)
-    summary.update(grid=str(args.grid.resolve().relative_to(ROOT)), cells_read=len(recs), cells_missing=missing,
-                   source="run folders" if args.run_folders else "records")
-    note = (f"Grid `{summary['grid']}`, {len(recs)} finished cells ({summary['source']})"
-            + (f"; not finished or stale: {', '.join(missing)}" if missing else "") + ".")
-    summary["note"] = note
-    atomic_write_json(args.out_prefix.with_suffix(".json"), json.loads(json.dumps(summary, default=str)))
-    write_markdown(summary, args.out_prefix.with_suffix(".md"), note)
-    plot(summary, args.out_prefix.with_suffix(".png"), f"{summary['grid']}: mean over seeds, 95% bootstrap interval")
-    print(f"wrote {args.out_prefix}.{{json,md,png}} ({len(recs)} cells, {len(missing)} missing)")
+    publish(tables(recs), args, recs, missing, write_markdown, plot)
     return 0
 
 
