@@ -112,6 +112,9 @@ def main(argv=None) -> int:
     p.add_argument("--rtol", type=float, default=1e-5, help="largest relative difference that counts as the same")
     p.add_argument("--out", type=Path, help="write OUT.json and OUT.md (default: print the table)")
     args = p.parse_args(argv)
+    if not (args.rtol >= 0 and args.rtol < float("inf")):  # NaN would make every comparison pass
+        print(f"error: --rtol {args.rtol}: must be a finite number >= 0, e.g. 1e-5", file=sys.stderr)
+        return 2
     runs = []
     for folder in (args.before, args.after):
         path = folder / "results.json"

@@ -44,3 +44,5 @@ def test_same_behaviour_and_each_kind_of_difference(tmp_path):
     assert json.loads((tmp_path / "out.json").read_text())["same_behaviour"] is True
     assert cr.main([str(tmp_path / "a"), str(tmp_path / "c")]) == 1
     assert cr.main([str(tmp_path / "a"), str(tmp_path / "d")]) == 2
+    for bad in ("nan", "inf", "-1"):  # a NaN tolerance would call any two runs the same
+        assert cr.main([str(tmp_path / "a"), str(tmp_path / "c"), "--rtol", bad]) == 2
