@@ -249,6 +249,7 @@ def test_the_trainers_dataset_flag_reads_dqn_replay_files(tmp_path, no_network):
         load_offline_data(f"dqn-replay:{tmp_path}/dqn/Breakout/1", get_task("pong"), **kw)
     for value, needle in ((f"dqn-replay:{tmp_path}/dqn/Breakout", "name the run folder"),
                           (f"dqn-replay:{tmp_path}/dqn/Breakout/1@x", "must be integers"),
+                          (f"dqn-replay:{tmp_path}/dqn/Breakout/1@", "name the checkpoints after @"),
                           (f"dqn-replay:{tmp_path}/none/Breakout/1", "does not exist"),
                           (f"dqn-replay:{tmp_path}/dqn/Breakout/1@7", "are not in")):
         with pytest.raises(UserError, match=needle) as err:

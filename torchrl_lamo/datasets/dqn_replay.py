@@ -81,7 +81,9 @@ def parse_dqn_replay_name(name) -> DQNReplayName | None:
     if not text.startswith(DQN_REPLAY_PREFIX):
         return None
     form = "dqn-replay:ROOT/<Game>/<run>[@C1,C2], e.g. dqn-replay:/data/dqn/Breakout/1@49"
-    path, _, ckpts = text[len(DQN_REPLAY_PREFIX):].partition("@")
+    path, at, ckpts = text[len(DQN_REPLAY_PREFIX):].partition("@")
+    if at and not ckpts.strip():
+        raise DQNReplayError(f"--dataset {text}: name the checkpoints after @ (or drop the @ for all), {form}")
     folder = Path(path).expanduser()
     if len(folder.parts) < 3 or not folder.name.isdigit():
         raise DQNReplayError(f"--dataset {text}: name the run folder, {form}")
