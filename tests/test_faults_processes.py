@@ -134,7 +134,8 @@ def test_a_signal_to_every_process_still_saves_and_rank_0_alone_says_so(data_roo
 # ---------------------------------------------------------------------- sweeps with tiny cells
 SCRIPT = '''\
 """A tiny trainer: --steps 10 finishes at once; 11 diverges (exit 3); 12 records a NaN score as finished;
-13 spawns a helper in a session of its own (as torchrun does), then waits; else waits for SIGTERM."""
+13 spawns a helper in a session of its own (as torchrun does), then waits; 20 holds its folder's lock
+and saves for 2 s at SIGTERM; else waits for SIGTERM."""
 import json
 import math
 import signal
@@ -167,6 +168,20 @@ def main(argv=None):
     if cfg.steps == 12:
         (out / "results.json").write_text('{"finished": true, "score": NaN, "config": {}}')
         return
+    if cfg.steps == 20:  # as a real run: holds its folder's lock; SIGTERM saves (slowly), then exits 143
+        import fcntl, os
+        lock = open(out / ".lock", "w")
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        lock.write(str(os.getpid()))
+        lock.flush()
+
+        def save_and_stop(signum, frame):
+            (out / "got_sigterm").write_text("1")
+            time.sleep(2.0)
+            (out / "checkpointed").write_text("1")
+            sys.exit(143)
+
+        signal.signal(signal.SIGTERM, save_and_stop)
     if cfg.steps == 13:
         helper = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(300)"], start_new_session=True)
         (out / "helper").write_text(str(helper.pid))
@@ -288,15 +303,25 @@ def test_a_grid_that_is_not_yaml_is_one_line(tmp_path):
     assert len(err.strip().splitlines()) == 1
 
 
-def test_ctrl_c_of_a_ray_sweep_reports_the_stopped_cells_and_exits_130(tmp_path):
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_a_signal_to_a_ray_sweep_checkpoints_the_runs_and_exits_128_plus_it(tmp_path, sig):
+    """The signal is the sweep's, not Tune's: it ends the Tune run, the stopped run gets SIGTERM
+    (not the SIGKILL a Ray worker gives its children by default), saves, and the sweep waits for it
+    to let go of its folder. The cell is interrupted whatever the timing of its attempt's end (Tune
+    used to take Ctrl-C, and a loaded machine once made the sweep call the cell failed, exit 1)."""
     pytest.importorskip("ray.tune")
-    grid = _tiny_grid(tmp_path, [19])
+    grid = _tiny_grid(tmp_path, [20])
     sweep = _sweep(grid, "--engine", "ray", "--num-cpus", "2")
-    run = tmp_path / "runs" / "s19" / "hopper-r1-s0"
+    run = tmp_path / "runs" / "s20" / "hopper-r1-s0"
     _wait_for(lambda: (run / "started").exists(), sweep, "the Ray trial", timeout=300)
-    sweep.send_signal(signal.SIGINT)
+    sweep.send_signal(sig)
     out, err = sweep.communicate(timeout=240)
-    assert sweep.returncode == 130, (out[-2000:], err[-3000:])
+    assert sweep.returncode == 128 + sig, (out[-2000:], err[-3000:])
+    assert (run / "got_sigterm").exists() and (run / "checkpointed").exists(), err[-3000:]
+    from torchrl_lamo.sweep.cell import lock_holder
+
+    assert lock_holder(run) is None  # the sweep exited after the run let go of its folder
     summary = json.loads((tmp_path / "runs" / "sweep_summary.json").read_text())
     assert [c["status"] for c in summary["cells"]] == ["interrupted"]
-    assert "[sweep] stopped by SIGINT" in err
+    assert f"[sweep] stopped by {sig.name}" in err.strip().splitlines()[-1]
+    assert "Traceback" not in err

@@ -35,7 +35,7 @@ from .._utils.cli_args import ArgumentParser, nonneg_int, positive_float, positi
 from .._utils.errors import UsageError
 from .._utils.io import atomic_write_bytes, atomic_write_json
 from .cell import attempt_records, cell_command, cell_state, divergence_note, read_results, score_is_finite, stop_live
-from .engines import ENGINES
+from .engines import ENGINES, soft_stop
 from .grid import Cell, Grid, load_grid
 from .records import read_record, stale_run_note, sync_record
 from .table import collect, format_markdown, table_rows
@@ -209,23 +209,16 @@ def _run(grid, engine, engine_kw, cells, pending, status, result, sweep_id, t0, 
         with lock:
             for c in pending:  # a sweep stopped half-way: say what never ended
                 if status[c.key] in ("pending", "running"):
-                    status[c.key] = "not run (sweep stopped)" if status[c.key] == "pending" else "interrupted"
+                    if cell_state(grid.run_dir(c)) == "finished":  # ended as the stop came
+                        status[c.key] = "finished"
+                        _sync_records(grid, [c])
+                    else:
+                        status[c.key] = "not run (sweep stopped)" if status[c.key] == "pending" else "interrupted"
         write()
     rows = result["table"]
     atomic_write_bytes(table_md, (f"# Sweep {grid.name} ({engine})\n\n" + format_markdown(rows)).encode())
     print(f"[sweep] wrote {summary_json} and {table_md}")
     print(format_markdown(rows), end="")
-    stopped = [c for c in pending if status[c.key] == "interrupted"]
-    if engine == "ray" and stopped:
-        # Tune takes Ctrl-C itself (our handler never runs): it stops the trials and returns as
-        # if the experiment had ended. Their runs checkpointed; say so, and exit as Ctrl-C does.
-        from ..trainer.config import TrainingInterrupted
-
-        print(f"\n[sweep] SIGINT: Ray Tune stopped {len(stopped)} running cell(s) before they finished "
-              f"({', '.join(c.label() for c in stopped[:3])}{' ...' if len(stopped) > 3 else ''}); their checkpoints "
-              "are kept.", file=sys.stderr, flush=True)
-        raise TrainingInterrupted("[sweep] stopped by SIGINT; run the same command again to resume the interrupted "
-                                  "cells from their checkpoints.", 130)
     return result
 
 
@@ -318,16 +311,24 @@ def _stop_on_signals() -> None:
     from ..trainer.config import TrainingInterrupted
 
     received: list[int] = []
+    soft: list[int] = []  # the first signal was handed to the engine
 
     def handler(signum, frame):
         received.append(signum)
         name = signal.Signals(signum).name
         if len(received) > 1:
             stop_live(signal.SIGKILL)
-            raise TrainingInterrupted(f"[sweep] {name} again: the running cells were killed; run the same "
-                                      "command again to resume them from their last checkpoints.", 128 + signum)
+            if soft:  # raised inside Ray Tune's loop, which may turn it into a bare KeyboardInterrupt: say it now
+                print(f"[sweep] {name} again: stopping Ray now (its runs on this machine still save a checkpoint "
+                      "as they stop); run the same command again to resume them.", file=sys.stderr, flush=True)
+                raise TrainingInterrupted("", 128 + signum)
+            raise TrainingInterrupted(f"[sweep] {name} again: the running cells were killed; run the same command "
+                                      "again to resume them from their last checkpoints.", 128 + signum)
         print(f"\n[sweep] {name}: starting no new cell; the running ones checkpoint and stop (send it again "
-              "to kill them at once).", file=sys.stderr, flush=True)
+              "to stop at once).", file=sys.stderr, flush=True)
+        if soft_stop(signum):  # Ray Tune: its trials stop as it stops them, and the sweep exits after
+            soft.append(signum)
+            return
         raise TrainingInterrupted(f"[sweep] stopped by {name}; run the same command again to resume the "
                                   "interrupted cells from their checkpoints.", 128 + signum)
 
