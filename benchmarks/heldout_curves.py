@@ -179,6 +179,12 @@ def plot(summary: dict[str, Any], path: Path, title: str) -> None:
     atomic_write_bytes(path, buf.getvalue())
 
 
+def task_label(grid, cell) -> str:
+    """The group a cell's curve joins: its task, and its ratio where the grid has several (the
+    tables key seeds by task, so two ratios' runs of one seed must never share a group)."""
+    return cell.task if len(grid.ratios) == 1 else f"{cell.task} (ratio {cell.ratio:g})"
+
+
 def load_records(grid_path: Path, run_folders: bool) -> tuple[list[dict[str, Any]], list[str]]:
     """The finished cells of the grid (records matching the grid now, or run folders' results),
     and one line per cell left out."""
@@ -191,7 +197,8 @@ def load_records(grid_path: Path, run_folders: bool) -> tuple[list[dict[str, Any
     for cell in grid.cells():
         res = read_results(grid.run_dir(cell)) if run_folders else (read_record(grid, cell) or {}).get("results")
         if res is not None and res.get("finished"):
-            recs.append({"method": cell.method, "task": cell.task, "seed": cell.seed, "results": res})
+            recs.append({"method": cell.method, "task": task_label(grid, cell), "seed": cell.seed, "ratio": cell.ratio,
+                         "results": res})
         else:
             missing.append(cell.label())
     return recs, missing

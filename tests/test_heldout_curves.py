@@ -74,3 +74,27 @@ def test_curves_finals_and_tests_match_a_direct_computation(hc, tmp_path):
     hc.plot(out, tmp_path / "h.png", "t")
     json.dumps(out, default=str)
     assert "0.25" in (tmp_path / "h.md").read_text() and (tmp_path / "h.png").stat().st_size > 1000
+
+
+def test_two_ratios_of_one_seed_are_two_groups_never_one(hc, tmp_path):
+    """The tables key a task's seeds by seed: a grid with two ratios must give two groups, or the
+    second ratio's run of a seed would replace the first's without a word."""
+    import yaml
+
+    (tmp_path / "x.py").write_text("")
+    grid = tmp_path / "g.yaml"
+    grid.write_text(yaml.safe_dump({"name": "g", "root": str(tmp_path), "out": str(tmp_path / "runs"),
+                                    "preset": "cpu", "tasks": ["hopper"], "ratios": [0.01, 1], "seeds": [0],
+                                    "methods": {"lamo": {"script": "x.py"}}}))
+    for ratio, shift in (("0.01", 0.0), ("1", 0.2)):
+        run = tmp_path / "runs" / "lamo" / f"hopper-r{ratio}-s0"
+        run.mkdir(parents=True)
+        res = _record("lamo", "hopper", 0)["results"]
+        for e in res["evals"]:
+            e["heldout_action_loss"] += shift
+        (run / "results.json").write_text(json.dumps(res))
+    recs, missing = hc.load_records(grid, run_folders=True)
+    assert missing == [] and sorted(r["task"] for r in recs) == ["hopper (ratio 0.01)", "hopper (ratio 1)"]
+    out = hc.summarise(hc.curves_from_records(recs))
+    one, full = out["tasks"]["hopper (ratio 0.01)"], out["tasks"]["hopper (ratio 1)"]
+    assert full["curves"]["lamo"][50]["value"] == pytest.approx(one["curves"]["lamo"][50]["value"] + 0.2)
