@@ -4,7 +4,9 @@
 # the paper's low-data regime) and at ratio 1 (all of it), then fine-tuned online for 5,000 env steps (2 batched envs, 500 frames
 # per rollout, 20 updates each), scored every 1,000 online env steps on one return target (3 episodes).
 # The issue asks for 20-50K online steps; one cell at that length is ~1 h here, so this grid is what fits
-# one session, and it says how the first 5K steps go, not where fine-tuning ends. Generate the data once:
+# one session, and it says how the first 5K steps go, not where fine-tuning ends. Ratio-1 cells
+# (2-core AMD EPYC Zen 4, two at once, 2026-12-21): median script wall 340 s (LaMo), 410 s (w/o
+# pre-training), 455 s (TorchRL's ODT); each cell's time is in its record. Generate the data once:
 #   python -m torchrl_lamo.datasets generate hopper-medium
 #   python -m torchrl_lamo.datasets generate walker2d-medium
 #   python -m torchrl_lamo.sweep benchmarks/grids/online_cpu.yaml --max-concurrent 2
