@@ -301,7 +301,9 @@ def test_bad_generate_args_one_line_before_work(roots, monkeypatch, capsys, args
 
 
 # ---------------------------------------------------------------------- 4. signals and kill -9 during generate
-GEN_LONG = ["generate", "hopper-medium", "--transitions", "40000", "--num-envs", "8"]
+# Long enough that the signal lands inside collection: an idle Zen 4 collects ~7K steps/s, so 40K
+# once ended (written, exit 0) before the test's SIGINT was handled. The tests stop it early.
+GEN_LONG = ["generate", "hopper-medium", "--transitions", "300000", "--num-envs", "8"]
 
 
 @pytest.mark.slow

@@ -21,11 +21,15 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 from .._utils.parent_watch import FORWARDS_ENV
 from .grid import Cell, Grid
+
+# what an engine calls as cells start and end: on_event(cell, event, info)
+Event = Callable[[Cell, str, dict], None]
 
 __all__ = ["CellFailed", "attempt_records", "cell_command", "cell_state", "divergence_note", "lock_holder",
            "read_results", "run_attempt", "score_is_finite", "stop_live"]
@@ -330,3 +334,32 @@ def _stop(proc: subprocess.Popen) -> None:
             proc.wait(timeout=wait)
         except subprocess.TimeoutExpired:
             continue
+
+
+def final_status(rec: dict) -> str | None:
+    """The cell's status after an attempt that no retry can change, else None: a run that
+    diverged, or a run folder another process holds (a run started by hand, another sweep)."""
+    if not rec.get("final"):
+        return None
+    if rec.get("locked_by") is not None:
+        return f"not run (run folder in use by pid {rec['locked_by']})"
+    return "diverged"
+
+
+def status_from_run(grid: Grid, cell: Cell, sweep_id: str, errored: bool) -> str:
+    """What a cell's run folder and this sweep's attempt records say, whatever an engine
+    reported: Ray Tune calls a trial it stopped at Ctrl-C terminated, not failed."""
+    state = cell_state(grid.run_dir(cell))
+    if state == "finished":
+        return "finished"
+    if state == "diverged":
+        return "diverged"
+    recs = attempt_records(grid, cell, sweep_id)
+    if recs and final_status(recs[-1]):
+        return final_status(recs[-1])  # type: ignore[return-value]
+    return "failed" if errored or (recs and not recs[-1].get("ok")) else "interrupted"
+
+
+def child_pythonpath() -> str:
+    """PYTHONPATH for a cell's process on any node: this checkout first, then the caller's."""
+    return os.pathsep.join([PACKAGE_PARENT, *[p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p]])
