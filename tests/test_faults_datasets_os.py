@@ -307,11 +307,16 @@ GEN_LONG = ["generate", "hopper-medium", "--transitions", "300000", "--num-envs"
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("sig, code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
-def test_signal_during_generate_exits_with_one_line(roots, tmp_path, sig, code):
+@pytest.mark.parametrize("sig, code, sigint_at_start", [
+    (signal.SIGINT, 130, signal.SIG_DFL), (signal.SIGTERM, 143, signal.SIG_DFL),
+    # how a shell starts a background job (`cmd &`): Python then never raises KeyboardInterrupt
+    (signal.SIGINT, 130, signal.SIG_IGN)], ids=["SIGINT", "SIGTERM", "SIGINT-background-job"])
+def test_signal_during_generate_exits_with_one_line(roots, tmp_path, sig, code, sigint_at_start):
     minari, cache = roots
     log = tmp_path / "logs" / "sig"
-    p = _start([*CLI, *GEN_LONG], _env(minari, cache), log)
+    # set explicitly: the child inherits an ignored SIGINT from a suite that was itself started with `&`
+    p = _start([*CLI, *GEN_LONG], _env(minari, cache), log,
+               preexec_fn=lambda: signal.signal(signal.SIGINT, sigint_at_start))
     _wait_for(lambda: _collecting(log, minari), p, "collection to start")
     p.send_signal(sig)
     rc, out, err = _finish(p, log)

@@ -75,6 +75,7 @@ def main(argv=None) -> int:
             print(f"error: --num-envs {args.num_envs}: must be <= {MAX_NUM_ENVS}.", file=sys.stderr)
             return 2
     state: dict = {}
+    _sigint_raises_even_in_background()
     if args.cmd == "generate":
         _term_raises_interrupt()
     try:
@@ -91,6 +92,16 @@ def main(argv=None) -> int:
             print(f"interrupted ({what}): nothing was written to the datasets root (the staging folder was "
                   "removed); run the same command again to start over.", file=sys.stderr)
         return code
+
+
+def _sigint_raises_even_in_background() -> None:
+    """A shell starts a background job (``cmd &``) with SIGINT ignored, and Python then never raises
+    ``KeyboardInterrupt``: ``kill -INT`` would be lost and a generation run to the end. The trainer
+    stops on SIGINT wherever it was started, so these commands do too."""
+    import signal
+
+    if signal.getsignal(signal.SIGINT) == signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 def _term_raises_interrupt() -> None:
