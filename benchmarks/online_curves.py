@@ -86,6 +86,8 @@ def tables(records: list[dict[str, Any]]) -> dict[str, Any]:
     out["env_steps_per_s"] = {f"{m}/{t}": sum(v) / len(v) for (m, t), v in speed.items()}
     out["final_online_env_steps"] = {f"{m}/{t}": sorted({max(c) for c in by_seed.values()})
                                      for (m, t), by_seed in curves.items()}
+    out["eval_episodes"] = sorted({int(e) for r in records
+                                   if isinstance(e := (r["results"].get("config") or {}).get("eval_episodes"), int)})
     return out
 
 
@@ -98,7 +100,8 @@ def write_markdown(summary: dict[str, Any], path: Path, note: str) -> None:
              f"D4RL-normalised score, mean over seeds [{100 * BOOTSTRAP['level']:g}% bootstrap interval] (rliable, "
              f"{BOOTSTRAP['reps']:,} resamples, seed {BOOTSTRAP['seed']}). Final: the run's `score`, the mean of "
              "its evaluations in the last window (the paper's protocol, as every offline table); gain = final minus "
-             "offline, per seed; last evaluation: the one at the last online step alone (3 episodes, noisier).", ""]
+             "offline, per seed; last evaluation: the one at the last online step alone "
+             f"({' or '.join(map(str, summary.get('eval_episodes') or ['?']))} episodes, noisier).", ""]
     for task, t in summary["curves"]["tasks"].items():
         lines += [f"## {task}", "", "| method | offline (online step 0) | final (last-window mean) | gain | "
                   "last evaluation | online env steps | collection env steps/s | final per seed |",
