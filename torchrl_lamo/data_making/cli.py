@@ -99,8 +99,9 @@ def _sigint_raises_even_in_background() -> None:
     ``KeyboardInterrupt``: ``kill -INT`` would be lost and a generation run to the end. The trainer
     stops on SIGINT wherever it was started, so these commands do too."""
     import signal
+    import threading
 
-    if signal.getsignal(signal.SIGINT) == signal.SIG_IGN:
+    if threading.current_thread() is threading.main_thread() and signal.getsignal(signal.SIGINT) == signal.SIG_IGN:
         signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
