@@ -355,8 +355,8 @@ def status_from_run(grid: Grid, cell: Cell, sweep_id: str, errored: bool) -> str
     if state == "diverged":
         return "diverged"
     recs = attempt_records(grid, cell, sweep_id)
-    if recs and final_status(recs[-1]):
-        return final_status(recs[-1])  # type: ignore[return-value]
+    if recs and (final := final_status(recs[-1])):
+        return final
     return "failed" if errored or (recs and not recs[-1].get("ok")) else "interrupted"
 
 
