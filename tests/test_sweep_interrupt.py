@@ -114,7 +114,11 @@ def test_a_signalled_sweep_stops_its_cells_and_says_so(tmp_path, sig):
         run = runs / "tiny" / f"hopper-r1-s{seed}"
         assert (run / "stopped").read_text() == "SIGTERM"  # each cell was asked to checkpoint
         lines = (runs / "tiny" / f"hopper-r1-s{seed}.attempts.jsonl").read_text().splitlines()
-        assert len(lines) == 1 and json.loads(lines[0])["rc"] == 143  # and was not retried
+        attempt = json.loads(lines[-1])
+        assert len(lines) == 1 and attempt["rc"] == 143  # and was not retried
+        assert attempt["stopped_by_sweep"] is True, attempt  # its own stop, not the cell's failure
+        assert f"[sweep] tiny hopper r=1 s={seed}: attempt stopped by the sweep (exit 143)" in out, out
+    assert "attempt failed" not in out, out
     assert not (runs / "tiny" / "hopper-r1-s2").exists()  # the waiting cell never started
     assert not any(_alive(p) for p in pids)
 

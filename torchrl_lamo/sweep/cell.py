@@ -260,6 +260,8 @@ def run_attempt(grid: Grid, cell: Cell, *, sweep_id: str, engine: str,
         rec["detail"] = next((ln for ln in reversed(tail) if ln.strip()), "")[-300:] if tail else ""
         if rc == 0:
             rec["detail"] = "exited 0 without a finished results.json"
+        elif stopping is not None and stopping.is_set():
+            rec["stopped_by_sweep"] = True  # the sweep's own SIGTERM: it checkpointed, not a failure
         if diverged is not None or rc == DIVERGED_RC:
             rec["diverged"], rec["final"] = True, True  # a retry would diverge again
             rec["detail"] = diverged or rec["detail"]

@@ -184,7 +184,8 @@ def _run(grid, engine, engine_kw, cells, pending, status, result, sweep_id, t0, 
                 print(f"[sweep] {cell.label()}: attempt {info.get('attempt', '?')} started", flush=True)
                 return
             if event == "attempt" and not info.get("ok"):
-                print(f"[sweep] {cell.label()}: attempt failed (exit {info.get('rc', '?')}): "
+                what = "stopped by the sweep" if info.get("stopped_by_sweep") else "failed"
+                print(f"[sweep] {cell.label()}: attempt {what} (exit {info.get('rc', '?')}): "
                       f"{info.get('detail', '')}", flush=True)
                 return
             if event == "done":
