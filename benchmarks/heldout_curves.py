@@ -221,14 +221,19 @@ def main(argv: list[str] | None = None) -> int:
 def publish(summary: dict[str, Any], args, recs: list, missing: list[str], markdown, plotter) -> None:
     """Where the summary came from (grid, cells read and missing), then ``<out-prefix>.{json,md,png}``
     written atomically by ``markdown`` and ``plotter`` (this script's, or benchmarks/online_curves.py's)."""
-    summary.update(grid=str(args.grid.resolve().relative_to(ROOT)), cells_read=len(recs), cells_missing=missing,
-                   source="run folders" if args.run_folders else "records")
-    note = (f"Grid `{summary['grid']}`, {len(recs)} finished cells ({summary['source']})"
+    ratios = sorted({r["ratio"] for r in recs})
+    grid = args.grid.resolve()
+    grid = grid.relative_to(ROOT) if grid.is_relative_to(ROOT) else grid  # a user's grid may live anywhere
+    summary.update(grid=str(grid), cells_read=len(recs), cells_missing=missing,
+                   source="run folders" if args.run_folders else "records", ratios=ratios)
+    # A one-ratio grid's groups are named by task alone: the ratio is said here instead.
+    at = f"ratio {ratios[0]:g}" if len(ratios) == 1 else "ratios " + ", ".join(f"{r:g}" for r in ratios)
+    note = (f"Grid `{summary['grid']}` ({at}), {len(recs)} finished cells ({summary['source']})"
             + (f"; not finished or stale: {', '.join(missing)}" if missing else "") + ".")
     summary["note"] = note
     atomic_write_json(args.out_prefix.with_suffix(".json"), json.loads(json.dumps(summary, default=str)))
     markdown(summary, args.out_prefix.with_suffix(".md"), note)
-    plotter(summary, args.out_prefix.with_suffix(".png"), f"{summary['grid']}: mean over seeds, 95% bootstrap interval")
+    plotter(summary, args.out_prefix.with_suffix(".png"), f"{summary['grid']} ({at}): mean over seeds, 95% bootstrap interval")
     print(f"wrote {args.out_prefix}.{{json,md,png}} ({len(recs)} cells, {len(missing)} missing)")
 
 

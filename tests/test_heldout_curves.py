@@ -98,3 +98,26 @@ def test_two_ratios_of_one_seed_are_two_groups_never_one(hc, tmp_path):
     out = hc.summarise(hc.curves_from_records(recs))
     one, full = out["tasks"]["hopper (ratio 0.01)"], out["tasks"]["hopper (ratio 1)"]
     assert full["curves"]["lamo"][50]["value"] == pytest.approx(one["curves"]["lamo"][50]["value"] + 0.2)
+
+
+def test_a_one_ratio_grid_outside_the_repo_names_its_ratio(hc, tmp_path):
+    """Groups of a one-ratio grid are named by task alone, so the note and the plot's title say the
+    ratio; a grid file outside the repository is named by its full path."""
+    import yaml
+
+    (tmp_path / "x.py").write_text("")
+    grid = tmp_path / "g.yaml"
+    grid.write_text(yaml.safe_dump({"name": "g", "root": str(tmp_path), "out": str(tmp_path / "runs"),
+                                    "preset": "cpu", "tasks": ["hopper"], "ratios": [0.01], "seeds": [0, 1],
+                                    "methods": {"lamo": {"script": "x.py"}}}))
+    for seed in (0, 1):
+        run = tmp_path / "runs" / "lamo" / f"hopper-r0.01-s{seed}"
+        run.mkdir(parents=True)
+        (run / "results.json").write_text(json.dumps(_record("lamo", "hopper", seed)["results"]))
+    prefix = tmp_path / "out" / "curves"
+    prefix.parent.mkdir()
+    assert hc.main(["--grid", str(grid), "--run-folders", "--out-prefix", str(prefix)]) == 0
+    summary = json.loads(prefix.with_suffix(".json").read_text())
+    assert summary["grid"] == str(grid) and summary["ratios"] == [0.01] and list(summary["tasks"]) == ["hopper"]
+    assert summary["note"].startswith(f"Grid `{grid}` (ratio 0.01), 2 finished cells (run folders)"), summary["note"]
+    assert "(ratio 0.01)" in prefix.with_suffix(".md").read_text()
