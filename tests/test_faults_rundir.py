@@ -395,3 +395,33 @@ def test_pinned_data_of_a_folder_of_an_earlier_version(tmp_path):
         run.pin_data({"resolved_id": "torchrl_lamo/hopper/medium-v0", "fingerprint": "f" * 32})
         assert run.pinned_data()["fingerprint"] == "f" * 32
         assert json.loads((folder / ".torchrl_lamo_run").read_text())["algorithm"] == "bc"
+
+
+def test_the_same_checkpoint_is_the_same_bytes(tmp_path):
+    """safetensors keeps the metadata in a Rust HashMap, whose order changes from call to call: the
+    same weights and metadata must still be written as the same bytes (a checkpoint's hash, or a
+    byte compare of two runs, says "same" only then), and read back as written."""
+    import torch
+    from safetensors import safe_open
+    from safetensors.torch import load, save
+
+    from torchrl_lamo._utils.io import canonical_safetensors
+    from torchrl_lamo.trainer import run_dir as rd
+
+    weights = {f"layer{i}.{k}": torch.arange(6.0).reshape(2, 3) * i for i in range(4) for k in ("w", "b")}
+    weights["steps"] = torch.tensor([7], dtype=torch.int64)
+    meta = {k: f"value-{k}" for k in ("name", "env", "seed", "ratio", "preset", "config", "format", "é")}
+    blobs = []
+    for i in range(6):
+        with rd.RunDir(tmp_path / f"r{i}") as run:
+            run.save_checkpoint(weights, {"step": 3}, meta)
+        blobs.append((tmp_path / f"r{i}" / rd.WEIGHTS).read_bytes())
+    assert all(b == blobs[0] for b in blobs), "the same checkpoint was written as different bytes"
+    with safe_open(str(tmp_path / "r0" / rd.WEIGHTS), framework="pt") as f:
+        assert f.metadata() == {**meta, "step": "3"}
+        assert {k: f.get_tensor(k) for k in f.keys()}.keys() == weights.keys()
+    raw = save(weights, metadata=meta)
+    again = canonical_safetensors(raw)
+    assert len(again) % 8 == len(raw) % 8 == 0 and again[8:].startswith(b'{"__metadata__":{"config"')
+    got = load(again)
+    assert got.keys() == weights.keys() and all(torch.equal(got[k], weights[k]) for k in weights)

@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any
 
 __all__ = ["atomic_path", "atomic_write_bytes", "atomic_write_json", "atomic_torch_save", "atomic_safetensors",
-           "to_json", "strict_json_value", "umask_mode", "NON_FINITE_KEY"]
+           "canonical_safetensors", "to_json", "strict_json_value", "umask_mode", "NON_FINITE_KEY"]
 
 
 def umask_mode() -> int:
@@ -146,11 +146,28 @@ def _failed_write(tmp: Path, err: RuntimeError) -> BaseException:
 
 
 def atomic_safetensors(tensors: dict, path: str | os.PathLike, metadata: dict[str, str] | None = None) -> None:
+    """The same tensors and metadata give the same bytes (see :func:`canonical_safetensors`)."""
     from safetensors.torch import save
 
     # safetensors wants contiguous CPU tensors that do not share memory.
     clean = {k: v.detach().to("cpu").contiguous().clone() for k, v in tensors.items()}
-    atomic_write_bytes(path, save(clean, metadata=metadata))
+    atomic_write_bytes(path, canonical_safetensors(save(clean, metadata=metadata)))
+
+
+def canonical_safetensors(data: bytes) -> bytes:
+    """``data`` (a safetensors file) with its header's keys in one fixed order: ``__metadata__``
+    sorted by key first, then the tensors by their data offsets. safetensors keeps the metadata in
+    a Rust ``HashMap``, whose order changes from one call to the next, so the same checkpoint
+    would otherwise be written as different bytes (and hash differently) each time. The tensor
+    data is not touched; the header keeps safetensors' compact JSON and 8-byte alignment."""
+    n = int.from_bytes(data[:8], "little")
+    header = json.loads(data[8:8 + n])
+    meta = header.pop("__metadata__", None)
+    ordered = {} if meta is None else {"__metadata__": dict(sorted(meta.items()))}
+    ordered.update(sorted(header.items(), key=lambda kv: (kv[1]["data_offsets"], kv[0])))
+    text = json.dumps(ordered, separators=(",", ":"), ensure_ascii=False).encode()
+    text += b" " * (-len(text) % 8)  # the data starts 8-byte aligned, as safetensors writes it
+    return len(text).to_bytes(8, "little") + text + data[8 + n:]
 
 
 def atomic_write_with(path: str | os.PathLike, writer: Callable[[Path], None], suffix: str = ".tmp") -> None:
