@@ -164,6 +164,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], allow_abbrev=False)
     p.add_argument("--grid", type=Path, default=ROOT / "benchmarks" / "grids" / "online_cpu.yaml")
     p.add_argument("--run-folders", action="store_true", help="read the run folders' results.json, not the records")
+    p.add_argument("--debug", action="store_true", help="show the traceback of a usage error")
     p.add_argument("--out-prefix", type=Path, default=ROOT / "benchmarks" / "results" / "online_cpu")
     args = p.parse_args(argv)
     recs, missing = load_records(args.grid, args.run_folders)
@@ -175,4 +176,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from torchrl_lamo.trainer.config import cli
+
+    cli(lambda argv: sys.exit(main(argv)))  # a usage error (e.g. a bad --grid) is one line and exit 2

@@ -616,6 +616,7 @@ def main(argv=None) -> dict:
     p.add_argument("--retries", type=int, default=1, help="retries of a failed run (resumed from its checkpoint)")
     p.add_argument("--address", default=None, help="ray: attach to a running Ray head (auto or host:6379)")
     p.add_argument("--num-cpus", type=int, default=None, help="ray: CPUs of a local Ray instance")
+    p.add_argument("--debug", action="store_true", help="show the traceback of a usage error")
     args = p.parse_args(argv)
     for flag in ("bootstrap_reps", "improvement_reps"):
         if getattr(args, flag) < 100:
@@ -707,4 +708,6 @@ def main(argv=None) -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    from torchrl_lamo.trainer.config import cli
+
+    cli(main)  # a usage error (a bad grid, a sweep running on its folders) is one line and exit 2

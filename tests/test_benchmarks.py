@@ -285,3 +285,18 @@ def test_official_speed_interleaves_and_compares():
     assert r["lambda0_vs_official_no_lm/fp32"]["meets_target"]
     assert r["lm_vs_official_lm/fp32"]["speedup"] == pytest.approx(4.0)
     assert "lambda0_vs_official_runsh/fp32" not in r  # no runsh row timed
+
+
+@pytest.mark.parametrize("script", ["scores", "heldout_curves", "online_curves"])
+def test_result_scripts_say_a_bad_grid_in_one_line(script, tmp_path):
+    """The scripts that build the committed tables: a usage error is one line and exit 2 (the
+    traceback only with --debug), like every command of the package."""
+    import subprocess
+
+    cmd = [sys.executable, str(BENCH / f"{script}.py"), "--grid", str(tmp_path / "none.yaml")]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr[-2000:]
+    assert r.stderr.strip().splitlines() == [f"error: {tmp_path / 'none.yaml'}: cannot read it (No such file or "
+                                             f"directory); pass the path of a GRID.yaml."], r.stderr
+    debug = subprocess.run([*cmd, "--debug"], capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert debug.returncode not in (0, 2) and "Traceback" in debug.stderr, debug.stderr[-2000:]

@@ -160,6 +160,32 @@ def test_rerun_skips_finished_cells(grid, local_summary):
     assert [c["status"] for c in dry["cells"]] == ["skipped", "skipped"]
 
 
+def test_collect_beside_a_running_sweep_reads_it_and_leaves_its_summary(grid, local_summary, capsys):
+    """``--collect`` while another sweep holds the folders' lock: the same table from the finished
+    cells, and that sweep's summary untouched (it is the running sweep's to write); a sweep that
+    would run cells is still refused in one line."""
+    import fcntl
+
+    out, local = local_summary
+    summary = out / "sweep_summary.json"
+    before = summary.read_bytes()
+    fd = os.open(out / ".sweep.lock", os.O_RDWR | os.O_CREAT)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        os.ftruncate(fd, 0)
+        os.write(fd, json.dumps({"pid": 4242, "host": "elsewhere", "grid_file": "g.yaml"}).encode())
+        got = main([str(grid), "--out", str(out), "--collect"])
+        assert got["table"] == local["table"]
+        assert summary.read_bytes() == before, "--collect wrote over the running sweep's summary"
+        said = capsys.readouterr().out
+        assert "another sweep is running (pid 4242 on elsewhere, g.yaml); collecting its finished cells" in said
+        assert "wrote" not in said
+        with pytest.raises(UsageError, match="another sweep is running .*pid 4242.*--collect reads"):
+            main([str(grid), "--out", str(out)])
+    finally:
+        os.close(fd)
+
+
 def test_records_let_a_fresh_checkout_skip_finished_cells(local_summary, tmp_path):
     """A grid with ``records``: finished cells are copied there; a new machine (no run folders)
     skips them and builds the same table; changed flags or a corrupt record run the cell again."""

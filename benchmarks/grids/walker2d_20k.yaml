@@ -2,7 +2,8 @@
 # Walker2d at ratio 0.01 (cpu_comparison.yaml: 32.3 +/- 6.6 vs 44.2 +/- 13.5; the paper: 74.5 for LaMo
 # at 100K steps). Is that a budget effect? The same two methods, data and preset, 10x the steps:
 # 20,000, evaluated every 2,000 (5 episodes per target, both paper extreme targets; score = the mean
-# over the evaluations in the last 20%: steps 16K-20K), with the held-out action loss (10 trajectories
+# over the evaluations in the last 20%,
+# step > 16K: those at 18K and 20K), with the held-out action loss (10 trajectories
 # never trained on, 256 fixed segments) at every evaluation.
 #
 # Cost: ~2.5 h of script wall per cell on the 2-core AMD EPYC with two cells at once (10x the

@@ -141,7 +141,15 @@ def run_sweep(grid: Grid, *, engine: str = "local", dry_run: bool = False, colle
         from .preflight import preflight
 
         preflight(grid, pending, states)  # the scripts' own parsers, before any cell or file
-    sweep_lock = None if dry_run else _lock_sweep(grid, sweep_id)
+    try:
+        sweep_lock = None if dry_run else _lock_sweep(grid, sweep_id)
+    except SweepRunning as busy:
+        if not collect_only:
+            raise
+        # Reading finished cells is safe beside the running sweep; its summary is its own to write.
+        sweep_lock, summary_json, table_md = None, None, None
+        print(f"[sweep] {grid.out}: another sweep is running ({busy.holder}); collecting its finished cells, "
+              f"its summary left as it is.", flush=True)
     if not dry_run:
         _sync_records(grid, cells)
     n = len(cells)
@@ -175,7 +183,8 @@ def _run(grid, engine, engine_kw, cells, pending, status, result, sweep_id, t0, 
             result["table"] = table_rows({**r, "score": None} if r["status"] == "diverged" else r
                                          for r in result["cells"] if r["finished"] or r["status"] == "diverged")
             result["wall_s"] = time.perf_counter() - t0
-            atomic_write_json(summary_json, result)
+            if summary_json is not None:
+                atomic_write_json(summary_json, result)
 
     def on_event(cell: Cell, event: str, info: dict) -> None:
         with lock:
@@ -217,10 +226,19 @@ def _run(grid, engine, engine_kw, cells, pending, status, result, sweep_id, t0, 
                         status[c.key] = "not run (sweep stopped)" if status[c.key] == "pending" else "interrupted"
         write()
     rows = result["table"]
-    atomic_write_bytes(table_md, (f"# Sweep {grid.name} ({engine})\n\n" + format_markdown(rows)).encode())
-    print(f"[sweep] wrote {summary_json} and {table_md}")
+    if table_md is not None:
+        atomic_write_bytes(table_md, (f"# Sweep {grid.name} ({engine})\n\n" + format_markdown(rows)).encode())
+        print(f"[sweep] wrote {summary_json} and {table_md}")
     print(format_markdown(rows), end="")
     return result
+
+
+class SweepRunning(UsageError):
+    """Another sweep holds ``<out>/.sweep.lock``; ``holder`` says which (pid, host, grid, start)."""
+
+    def __init__(self, message: str, holder: str):
+        super().__init__(message)
+        self.holder = holder
 
 
 def _lock_sweep(grid: Grid, sweep_id: str) -> int:
@@ -244,8 +262,9 @@ def _lock_sweep(grid: Grid, sweep_id: str) -> int:
         who = f"pid {held.get('pid', '?')}" + (f" on {held['host']}" if held.get("host") else "")
         what = f", {held['grid_file']}" if held.get("grid_file") else ""
         since = f", since {held['started_utc']}" if held.get("started_utc") else ""
-        raise UsageError(f"{grid.out}: another sweep is running on these run folders ({who}{what}{since}); wait "
-                         f"for it to end or stop it (kill {held.get('pid', 'PID')}), then run this again.") from None
+        raise SweepRunning(f"{grid.out}: another sweep is running on these run folders ({who}{what}{since}); wait "
+                           f"for it to end or stop it (kill {held.get('pid', 'PID')}), then run this again "
+                           f"(--collect reads its finished cells meanwhile).", holder=f"{who}{what}{since}") from None
     os.ftruncate(fd, 0)
     os.write(fd, json.dumps({"pid": os.getpid(), "host": socket.gethostname(), "sweep_id": sweep_id,
                              "grid_file": grid.source,
