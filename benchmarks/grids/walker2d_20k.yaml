@@ -6,8 +6,8 @@
 # step > 16K: those at 18K and 20K), with the held-out action loss (10 trajectories
 # never trained on, 256 fixed segments) at every evaluation.
 #
-# Cost: ~2.5 h of script wall per cell on the 2-core AMD EPYC with two cells at once (10x the
-# ~890 s / ~1,010 s of cpu_comparison's 2,000-step Walker2d cells), ~7.5 h for the 6 cells. It runs
+# Cost: ~2.1 h of script wall per cell on the 2-core AMD EPYC Zen 4 with two cells at once (measured on
+# seed 0: ~7,700 s over two attempts, in the records), ~6.5 h for the 6 cells. It runs
 # in pieces: a sweep that is stopped (Ctrl-C, SIGTERM, --time-budget) checkpoints its cells, the next
 # run of the same command resumes them, finished cells are committed as records.
 #   python -m torchrl_lamo.datasets generate walker2d-medium
