@@ -326,6 +326,35 @@ def test_signal_during_generate_exits_with_one_line(roots, tmp_path, sig, code, 
     assert _datasets(minari) == [] and _leftovers(minari) == [], os.listdir(minari)
 
 
+def _maps_torch(p: subprocess.Popen) -> bool:
+    try:
+        return "libtorch" in Path(f"/proc/{p.pid}/maps").read_text()
+    except OSError:  # exited
+        return True
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not Path("/proc/self/maps").exists(), reason="needs /proc")
+@pytest.mark.parametrize("after_s", [0.0, 0.3, 0.8])
+def test_sigint_while_the_command_is_still_importing_is_one_line(roots, tmp_path, after_s):
+    """Ctrl-C while torch (and then the generator) is being imported: the command has installed
+    its handler before any heavy import (the datasets packages import their modules on first
+    use), so it is the same one line and exit 130, never a KeyboardInterrupt traceback, and
+    never CPython's exit by SIGINT (-2) that a KeyboardInterrupt raised inside an extension's
+    own Python code can leave behind even when it is caught."""
+    minari, cache = roots
+    log = tmp_path / "logs" / "early"
+    p = _start([*CLI, *GEN_LONG], _env(minari, cache), log,
+               preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    _wait_for(lambda: _maps_torch(p), p, "torch to be loading")
+    time.sleep(after_s)
+    p.send_signal(signal.SIGINT)
+    rc, out, err = _finish(p, log)
+    lines = _lines(err)
+    assert rc == 130 and len(lines) == 1 and lines[0].startswith("interrupted (SIGINT)"), _describe(rc, out, err)
+    assert _datasets(minari) == [] and _leftovers(minari) == [], os.listdir(minari)
+
+
 @pytest.mark.slow
 def test_kill_9_during_generate_then_rerun(roots, tmp_path):
     minari, cache = roots

@@ -17,11 +17,15 @@ trainer: a run that may generate missing data asks :func:`ensure_dataset` here.
 Command line: ``python -m torchrl_lamo.datasets {generate,train-policy,info,...}`` (:mod:`.cli`).
 """
 from .._utils.lazy import lazy_exports
-from .ensure import ensure_dataset
-from .generate import MAX_NUM_ENVS, check_data_root, collect_episodes, generate_dataset
-from .minari_writing import using_minari_root
 
-_LAZY = {  # the behaviour-policy modules (torch, torchrl objectives/collectors) load on first use
+_LAZY = {  # each loads its module on first use: the generator imports torch and gymnasium, the
+    # behaviour-policy modules torchrl's objectives and collectors
+    "ensure_dataset": "ensure",
+    "MAX_NUM_ENVS": "generate",
+    "check_data_root": "generate",
+    "collect_episodes": "generate",
+    "generate_dataset": "generate",
+    "using_minari_root": "minari_writing",
     "BatchedPolicy": "behaviour",
     "evaluate_policy": "behaviour",
     "export_closest_snapshot": "sac",

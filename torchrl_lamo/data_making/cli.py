@@ -68,17 +68,17 @@ def main(argv=None) -> int:
     i.add_argument("--seed", type=seed_int, default=0)
 
     args = parser.parse_args(argv)
-    if args.cmd == "generate":
-        from .generate import MAX_NUM_ENVS
-
-        if args.num_envs > MAX_NUM_ENVS:  # before any env is made: thousands exhaust memory
-            print(f"error: --num-envs {args.num_envs}: must be <= {MAX_NUM_ENVS}.", file=sys.stderr)
-            return 2
     state: dict = {}
-    _sigint_raises_even_in_background()
+    _sigint_raises()  # before the first heavy import (torch, gymnasium): a Ctrl-C there is one line too
     if args.cmd == "generate":
         _term_raises_interrupt()
     try:
+        if args.cmd == "generate":
+            from .generate import MAX_NUM_ENVS
+
+            if args.num_envs > MAX_NUM_ENVS:  # before any env is made: thousands exhaust memory
+                print(f"error: --num-envs {args.num_envs}: must be <= {MAX_NUM_ENVS}.", file=sys.stderr)
+                return 2
         return _run(args, state)
     except KeyboardInterrupt as err:  # SIGINT; GenerationInterrupted: SIGTERM
         code = getattr(err, "exit_code", 130)
@@ -94,15 +94,26 @@ def main(argv=None) -> int:
         return code
 
 
-def _sigint_raises_even_in_background() -> None:
-    """A shell starts a background job (``cmd &``) with SIGINT ignored, and Python then never raises
-    ``KeyboardInterrupt``: ``kill -INT`` would be lost and a generation run to the end. The trainer
-    stops on SIGINT wherever it was started, so these commands do too."""
+def _sigint_raises() -> None:
+    """SIGINT raises :class:`GenerationInterrupted` (exit 130), wherever the command was started.
+
+    A shell starts a background job (``cmd &``) with SIGINT ignored, and Python then never raises
+    ``KeyboardInterrupt``: ``kill -INT`` would be lost and a generation run to the end (the trainer
+    stops on SIGINT wherever it was started, so these commands do too). A subclass, not
+    ``KeyboardInterrupt`` itself: CPython flags a plain ``KeyboardInterrupt`` that leaves code run
+    through ``PyRun_String`` (as extensions do while they are imported) as unhandled, and ends the
+    process by SIGINT (exit -2) even after this command caught it and said so (1 Ctrl-C in 10
+    during ``info``'s imports did, before)."""
     import signal
     import threading
 
-    if threading.current_thread() is threading.main_thread() and signal.getsignal(signal.SIGINT) == signal.SIG_IGN:
-        signal.signal(signal.SIGINT, signal.default_int_handler)
+    from ..datasets.errors import GenerationInterrupted
+
+    def on_int(signum, frame):
+        raise GenerationInterrupted("", 130)
+
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGINT, on_int)
 
 
 def _term_raises_interrupt() -> None:

@@ -35,14 +35,25 @@ Command line: ``python -m torchrl_lamo.datasets {generate,train-policy,info} ...
 """
 import importlib
 
-from .buffer import SAMPLING_SCHEMES, FullWindowSampler, LaMoReplayBuffer, SegmentSampler, subsample_episodes
-from .corpus import LanguageCorpus, smollm2_tokenizer
-from .errors import DatasetCorruptError, DatasetNotFoundError, InvalidDataError, UnknownDatasetError
-from .fingerprint import data_fingerprint
-from .frame_buffer import FrameReplayBuffer, load_dqn_replay, load_frame_dataset, make_replay_buffer
-from .loader import load_minari_tensordict
-from .resolve import ResolvedDataset, generated_dataset_id, minari_root, resolve_dataset
-from .transitions import TransitionSampler
+from .._utils.lazy import lazy_exports
+
+# Every name loads its module on first use: `python -m torchrl_lamo.datasets` starts (and takes
+# Ctrl-C as one line) before torch, torchrl and minari are imported, and `import
+# torchrl_lamo.datasets.errors` stays light.
+_EXPORTS = {
+    "SAMPLING_SCHEMES": "buffer", "FullWindowSampler": "buffer", "LaMoReplayBuffer": "buffer",
+    "SegmentSampler": "buffer", "subsample_episodes": "buffer",
+    "LanguageCorpus": "corpus", "smollm2_tokenizer": "corpus",
+    "DatasetCorruptError": "errors", "DatasetNotFoundError": "errors", "InvalidDataError": "errors",
+    "UnknownDatasetError": "errors",
+    "data_fingerprint": "fingerprint",
+    "FrameReplayBuffer": "frame_buffer", "load_dqn_replay": "frame_buffer", "load_frame_dataset": "frame_buffer",
+    "make_replay_buffer": "frame_buffer",
+    "load_minari_tensordict": "loader",
+    "ResolvedDataset": "resolve", "generated_dataset_id": "resolve", "minari_root": "resolve",
+    "resolve_dataset": "resolve",
+    "TransitionSampler": "transitions",
+}
 
 # Names of the making part that code imports from here. A name, not an import: the reading
 # modules never import torchrl_lamo.data_making (tests/test_layout.py), and this map resolves
@@ -52,17 +63,19 @@ _FROM_DATA_MAKING = frozenset({
     "policy_path", "train_policy",
 })
 
+_reading_getattr, _reading_dir = lazy_exports(__name__, globals(), _EXPORTS)
+
 
 def __getattr__(name: str):
     if name in _FROM_DATA_MAKING:
         value = getattr(importlib.import_module("torchrl_lamo.data_making"), name)
         globals()[name] = value
         return value
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    return _reading_getattr(name)
 
 
 def __dir__():
-    return sorted(set(globals()) | _FROM_DATA_MAKING)
+    return sorted(set(_reading_dir()) | _FROM_DATA_MAKING)
 
 
 __all__ = [
