@@ -103,6 +103,7 @@ def test_dqn_replay_files_load_with_frames_actions_rewards_boundaries_and_rtg(tm
     assert meta["layout"] == "files" and meta["checkpoints"] == [0, 1] and meta["episodes"] == 5
     assert meta["incomplete_rows"] == 11 + 30 and meta["padding_rows"] == PAD * 6
     assert meta["rows"] == len(arrays0[1]) + len(arrays1[1])
+    assert meta["reward_units"].startswith("clipped to [-1, 1]")  # every run records the units of its returns-to-go
     sd, row = rb.storage_data, 0
     for frames, actions, rewards in episodes:
         T = len(actions)

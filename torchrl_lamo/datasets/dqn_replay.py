@@ -44,6 +44,9 @@ __all__ = ["DQNReplayError", "DQNReplaySource", "DQNReplayName", "parse_dqn_repl
            "build_dqn_replay", "REQUIRED_ARRAYS", "DQN_REPLAY_PREFIX"]
 
 REQUIRED_ARRAYS = ("observation", "action", "reward", "terminal")
+# What a run records of these rewards (its dataset info): Dopamine clipped them before storing,
+# so returns-to-go are in clipped units while the evaluator subtracts the game's raw rewards.
+REWARD_UNITS = "clipped to [-1, 1] (as Dopamine stored them); evaluation subtracts raw game rewards"
 _FILE = re.compile(r"^(?P<name>.+)_ckpt\.(?P<ckpt>\d+)\.gz$")
 _CHUNK = 20_000  # rows read at a time (~140 MB of frames)
 

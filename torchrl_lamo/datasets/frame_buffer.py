@@ -36,7 +36,7 @@ from .._utils.paths import cache_root
 from ..envs.tasks import TASKS, Task, get_task
 from ._staging import move_into_place, remove_stale_staging, staging_dir
 from .buffer import LaMoReplayBuffer, check_sampling
-from .dqn_replay import build_dqn_replay, find_dqn_replay, frame_dataset_id
+from .dqn_replay import REWARD_UNITS, build_dqn_replay, find_dqn_replay, frame_dataset_id
 from .episodes import episode_column, returns_to_go
 from .errors import DatasetCorruptError, InvalidDataError, read_json, reason
 from .loader import _fingerprint, _regenerate_hint, open_minari
@@ -201,6 +201,7 @@ def load_dqn_replay(dataset_id: str, root, checkpoints=None, num_actions: int | 
     frames, transitions, meta = _cached(target, build, {"dataset_id": name, "path": str(source.folder),
                                                         "layout": source.layout})
     kept = {k: meta[k] for k in ("layout", "checkpoints", "rows", "incomplete_rows", "padding_rows", "episodes")}
+    kept["reward_units"] = REWARD_UNITS
     return FrameDataset(frames, transitions, int(meta["num_actions"]), name, "dqn-replay", task, kept)
 
 
