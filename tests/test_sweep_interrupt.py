@@ -69,9 +69,9 @@ def _grid(tmp_path: Path, steps: int) -> Path:
     return path
 
 
-def _start(grid: Path) -> subprocess.Popen:
+def _start(grid: Path, *extra: str) -> subprocess.Popen:
     env = {**os.environ, "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
-    return subprocess.Popen([sys.executable, "-m", "torchrl_lamo.sweep", str(grid), "--max-concurrent", "2"],
+    return subprocess.Popen([sys.executable, "-m", "torchrl_lamo.sweep", str(grid), "--max-concurrent", "2", *extra],
                             cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
@@ -142,3 +142,38 @@ def test_a_second_signal_kills_a_slow_checkpoint(tmp_path):
     while any(_alive(p) for p in pids):
         assert time.monotonic() < deadline, "a cell outlived the second signal"
         time.sleep(0.05)
+
+
+def test_a_time_limit_stops_the_running_cells_like_a_signal_and_exits_0(tmp_path):
+    """``--time-limit S``: at S seconds the running cells get SIGTERM (they checkpoint), none is
+    retried, the waiting one never starts, the summary says why for each, and the sweep ends with
+    exit 0 and one last line saying how to resume, so a batch job or session can plan its end."""
+    runs = tmp_path / "runs"
+    sweep = _start(_grid(tmp_path, steps=100), "--time-limit", "8")
+    t0 = time.monotonic()
+    pids = _wait_started(runs, sweep)
+    out, err = sweep.communicate(timeout=90)
+    assert sweep.returncode == 0, (out, err)
+    assert time.monotonic() - t0 < 60  # the cells would sleep 120 s
+    assert "[sweep] --time-limit 8 s reached: starting no new cell" in err
+    assert err.strip().splitlines()[-1] == ("[sweep] stopped at --time-limit 8 s: 2 cell(s) checkpointed; run the "
+                                            "same command again to resume them."), err
+    assert "Traceback" not in err
+    summary = json.loads((runs / "sweep_summary.json").read_text())
+    status = {c["key"]: c["status"] for c in summary["cells"]}
+    assert status == {"tiny/hopper-r1-s0": "stopped (time limit)", "tiny/hopper-r1-s1": "stopped (time limit)",
+                      "tiny/hopper-r1-s2": "not run (time limit)"}, status
+    for seed in (0, 1):
+        assert (runs / "tiny" / f"hopper-r1-s{seed}" / "stopped").read_text() == "SIGTERM"
+        lines = (runs / "tiny" / f"hopper-r1-s{seed}.attempts.jsonl").read_text().splitlines()
+        assert len(lines) == 1 and json.loads(lines[0])["stopped_by_sweep"] is True  # not retried
+    assert not (runs / "tiny" / "hopper-r1-s2").exists()
+    assert not any(_alive(p) for p in pids)
+
+
+def test_the_time_limit_is_for_the_local_engine(tmp_path):
+    from torchrl_lamo.sweep.cli import main
+    from torchrl_lamo._utils.errors import UsageError
+
+    with pytest.raises(UsageError, match="--time-limit is for --engine local"):
+        main([str(_grid(tmp_path, steps=100)), "--engine", "submitit", "--time-limit", "10", "--dry-run"])

@@ -66,6 +66,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--time-budget", type=positive_float, default=None,
                    help="local: start no new cell after this many seconds, nor one that its method's finished "
                         "cells (run folders, records) say would end after them")
+    p.add_argument("--time-limit", type=positive_float, default=None,
+                   help="local: after this many seconds the running cells checkpoint and stop, as on Ctrl-C "
+                        "(status 'stopped (time limit)'), and the sweep ends, exit 0 unless a cell failed; the "
+                        "same command resumes them")
     p.add_argument("--summary", default=None, help="the summary JSON (default <out>/sweep_summary.json)")
     p.add_argument("--dry-run", action="store_true", help="print each cell's command; run and write nothing")
     p.add_argument("--collect", action="store_true", help="run nothing: the summary and table of the finished cells")
@@ -95,8 +99,9 @@ def run_sweep(grid: Grid, *, engine: str = "local", dry_run: bool = False, colle
     """Run ``grid`` with ``engine`` (keywords: see :mod:`torchrl_lamo.sweep.engines`); returns the summary."""
     if engine not in ENGINES:
         raise UsageError(f"--engine {engine}: choose one of {', '.join(sorted(ENGINES))}.")
-    if engine != "local" and engine_kw.get("time_budget_s") is not None:
-        raise UsageError("--time-budget is for --engine local; drop it (or use the engine's own time limits).")
+    for key, flag in (("time_budget_s", "--time-budget"), ("time_limit_s", "--time-limit")):
+        if engine != "local" and engine_kw.get(key) is not None:
+            raise UsageError(f"{flag} is for --engine local; drop it (or use the engine's own time limits).")
     if engine != "ray" and any(engine_kw.get(k) is not None for k in ("address", "num_cpus", "num_gpus")):
         raise UsageError("--address/--num-cpus/--num-gpus are for --engine ray; drop them or add --engine ray.")
     if engine == "ray" and not (dry_run or collect_only):
@@ -306,7 +311,8 @@ def main(argv: list[str] | None = None) -> dict:
         v = getattr(args, name)
         if v is not None and v < (0 if name == "num_gpus" else 1):
             raise UsageError(f"--{name.replace('_', '-')} {v}: must be >= {0 if name == 'num_gpus' else 1}.")
-    kw: dict[str, Any] = dict(max_concurrent=args.max_concurrent, time_budget_s=args.time_budget)
+    kw: dict[str, Any] = dict(max_concurrent=args.max_concurrent, time_budget_s=args.time_budget,
+                              time_limit_s=args.time_limit)
     if args.engine == "ray":
         kw.update(address=args.address, num_cpus=args.num_cpus, num_gpus=args.num_gpus)
     elif args.address or args.num_cpus is not None or args.num_gpus is not None:

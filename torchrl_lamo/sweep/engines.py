@@ -66,19 +66,22 @@ def cpu_use_note(grid: Grid, cells: Sequence[Cell], max_concurrent: int, cores: 
 
 
 def run_local(grid: Grid, cells: Sequence[Cell], *, sweep_id: str, on_event: Event, max_concurrent: int = 1,
-              time_budget_s: float | None = None, **_: Any) -> dict[str, str]:
+              time_budget_s: float | None = None, time_limit_s: float | None = None, **_: Any) -> dict[str, str]:
     """Cells on this machine, ``max_concurrent`` at a time; no new cell after ``time_budget_s``,
-    nor a new one that its method's finished cells say would run past it (:mod:`.budget`)."""
+    nor a new one that its method's finished cells say would run past it (:mod:`.budget`). At
+    ``time_limit_s`` the running cells are stopped as on Ctrl-C (each checkpoints; ``interrupted``)
+    and no cell starts after it: a session or batch job that ends keeps every step run so far."""
     note = cpu_use_note(grid, cells, max_concurrent, _cores())
     if note:
         print(note, file=sys.stderr, flush=True)
     t0 = time.perf_counter()
     lock = threading.Lock()
     stopping = threading.Event()  # the sweep was interrupted: no new cell, no retry
+    limit_hit = threading.Event()  # ... by its --time-limit
 
     def attempts(cell: Cell) -> str:
         if stopping.is_set():
-            return "not run (sweep stopped)"
+            return "not run (time limit)" if limit_hit.is_set() else "not run (sweep stopped)"
         if time_budget_s is not None:
             left = time_budget_s - (time.perf_counter() - t0)
             if left <= 0:
@@ -101,8 +104,8 @@ def run_local(grid: Grid, cells: Sequence[Cell], *, sweep_id: str, on_event: Eve
                 return "finished"
             if final_status(rec):
                 return final_status(rec)  # type: ignore[return-value]
-            if stopping.is_set():  # stopped by the sweep's interrupt (it checkpointed): not a failure to retry
-                return "interrupted"
+            if stopping.is_set():  # stopped by the sweep's interrupt or time limit (it checkpointed): no retry
+                return "stopped (time limit)" if limit_hit.is_set() and rec.get("stopped_by_sweep") else "interrupted"
         return "failed"
 
     def one(cell: Cell) -> str:
@@ -111,16 +114,35 @@ def run_local(grid: Grid, cells: Sequence[Cell], *, sweep_id: str, on_event: Eve
             on_event(cell, "done", {"status": status})
         return status
 
+    def at_limit() -> None:
+        with lock:
+            print(f"[sweep] --time-limit {time_limit_s:g} s reached: starting no new cell; the running ones "
+                  "checkpoint and stop.", file=sys.stderr, flush=True)
+        limit_hit.set()
+        stopping.set()
+        stop_live()
+
+    timer = threading.Timer(time_limit_s, at_limit) if time_limit_s is not None else None
     pool = ThreadPoolExecutor(max_workers=max(1, max_concurrent), thread_name_prefix="sweep-cell")
     try:
+        if timer is not None:
+            timer.daemon = True
+            timer.start()
         futures = {c.key: pool.submit(one, c) for c in cells}
-        return {key: f.result() for key, f in futures.items()}
+        status = {key: f.result() for key, f in futures.items()}
+        if limit_hit.is_set():
+            stopped = sum(s == "stopped (time limit)" for s in status.values())
+            print(f"[sweep] stopped at --time-limit {time_limit_s:g} s: {stopped} cell(s) checkpointed; run the "
+                  "same command again to resume them.", file=sys.stderr, flush=True)
+        return status
     except BaseException:
         stopping.set()
         pool.shutdown(wait=False, cancel_futures=True)
         stop_live()  # the running attempts checkpoint and exit; a re-run resumes them
         raise
     finally:
+        if timer is not None:
+            timer.cancel()
         pool.shutdown(wait=True)
 
 
