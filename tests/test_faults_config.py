@@ -241,6 +241,7 @@ OTHER_CASES = [
     ("sweep-abbrev", ["-m", "torchrl_lamo.sweep", "g.yaml", "--max-conc", "2"], ["--max-conc", "--max-concurrent"]),
     ("sweep-retries-neg", ["-m", "torchrl_lamo.sweep", "g.yaml", "--retries", "-1"], ["--retries"]),
     ("sweep-budget-nan", ["-m", "torchrl_lamo.sweep", "g.yaml", "--time-budget", "nan"], ["--time-budget"]),
+    ("sweep-limit-0", ["-m", "torchrl_lamo.sweep", "g.yaml", "--time-limit", "0"], ["--time-limit"]),
 ]
 
 
