@@ -102,8 +102,7 @@ def _sigint_raises() -> None:
     stops on SIGINT wherever it was started, so these commands do too). A subclass, not
     ``KeyboardInterrupt`` itself: CPython flags a plain ``KeyboardInterrupt`` that leaves code run
     through ``PyRun_String`` (as extensions do while they are imported) as unhandled, and ends the
-    process by SIGINT (exit -2) even after this command caught it and said so (1 Ctrl-C in 10
-    during ``info``'s imports did, before)."""
+    process by SIGINT (exit -2) even after this command caught it and said so."""
     import signal
     import threading
 
