@@ -6,8 +6,8 @@
 # step > 16K: those at 18K and 20K), with the held-out action loss (10 trajectories
 # never trained on, 256 fixed segments) at every evaluation.
 #
-# Cost: ~2.1 h of script wall per cell on the 2-core AMD EPYC Zen 4 with two cells at once (measured on
-# seed 0: ~7,700 s over two attempts, in the records), ~6.5 h for the 6 cells. It runs
+# Cost: ~2.1-2.4 h of script wall per cell on the 2-core AMD EPYC Zen 4 with two cells at once (measured:
+# 7,435-8,605 s summed over a cell's attempts, in DIR.attempts.jsonl), ~7 h for the 6 cells. It runs
 # in pieces: a sweep that is stopped (Ctrl-C, SIGTERM, --time-budget) checkpoints its cells, the next
 # run of the same command resumes them, finished cells are committed as records.
 #   python -m torchrl_lamo.datasets generate walker2d-medium
