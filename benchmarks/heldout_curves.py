@@ -67,6 +67,26 @@ def _intervals(values: dict[str, list[float]]) -> dict[str, dict[str, float]]:
     return {k: {**agg[k]["mean"], "n": len(values[k])} for k in agg}
 
 
+def _paired_curves(curves, task, reference, present, steps) -> dict[str, dict[int, dict[str, Any]]]:
+    """Per other method and step: ``reference`` minus it on each seed both logged, and the mean of
+    those differences with its interval. The seeds differ by more than the methods (each holds out
+    its own trajectories), so these, not the two mean curves, show what pre-training changes."""
+    if (reference, task) not in curves:
+        return {}
+    ref, out = curves[(reference, task)], {}
+    for m in present:
+        if m == reference:
+            continue
+        other, rows = curves[(m, task)], {}
+        for s in steps:
+            by_seed = {sd: ref[sd][s] - other[sd][s] for sd in sorted(set(ref) & set(other))
+                       if s in ref[sd] and s in other[sd]}
+            if by_seed:
+                rows[s] = {**_intervals({"d": list(by_seed.values())})["d"], "by_seed": by_seed}
+        out[m] = rows
+    return out
+
+
 def summarise(curves: dict[tuple[str, str], dict[int, dict[int, float]]], *, reference: str = REFERENCE,
               labels: dict[str, str] = LABELS) -> dict[str, Any]:
     """Curves (per step: mean and interval over the seeds that reached it), the final-step value
@@ -110,7 +130,8 @@ def summarise(curves: dict[tuple[str, str], dict[int, dict[int, float]]], *, ref
                 family.append(comps[-1])
         out["tasks"][task] = {"methods": present, "curves": {m: {s: per_step[s][m] for s in steps if m in per_step[s]}
                                                              for m in present},
-                              "final": finals, "comparisons": comps}
+                              "final": finals, "comparisons": comps,
+                              "paired_curves": _paired_curves(curves, task, reference, present, steps)}
     for c, q in zip(family, holm([c["p"] for c in family])):
         c.update(p_holm=q, holm_family=sum(x["p"] is not None for x in family))
     return out
@@ -138,6 +159,15 @@ def write_markdown(summary: dict[str, Any], path: Path, note: str) -> None:
             c = t["curves"][m]
             lines.append(f"| {LABELS.get(m, m)} | " + " | ".join(_fmt(c[st]["value"]) if st in c else "-"
                                                               for st in steps) + " |")
+        for m, rows in t.get("paired_curves", {}).items():
+            if rows:
+                lines += ["", f"LaMo minus {LABELS.get(m, m)}, paired by seed (mean [interval]; "
+                          "below 0: LaMo's error is lower):", "",
+                          "| step | " + " | ".join(str(st) for st in rows) + " |", "|---" * (len(rows) + 1) + "|",
+                          "| difference | " + " | ".join(f"{_fmt(r['value'])} [{_fmt(r['low'])}, {_fmt(r['high'])}]"
+                                                        for r in rows.values()) + " |",
+                          "| seeds below 0 | " + " | ".join(f"{sum(v < 0 for v in r['by_seed'].values())} of "
+                                                           f"{len(r['by_seed'])}" for r in rows.values()) + " |"]
         if t["comparisons"]:
             lines += ["", "| LaMo minus | mean difference [interval] | pairs | p (exact) | p Holm | smallest p possible |",
                       "|---|---|---|---|---|---|"]
@@ -161,7 +191,9 @@ def plot(summary: dict[str, Any], path: Path, title: str) -> None:
     import matplotlib.ticker
 
     tasks = list(summary["tasks"])
-    fig, axes = plt.subplots(1, len(tasks), figsize=(5.5 * len(tasks), 4), squeeze=False)
+    paired = any(summary["tasks"][t].get("paired_curves") for t in tasks)
+    fig, axes = plt.subplots(1 + paired, len(tasks), figsize=(5.5 * len(tasks), 4 + 3.5 * paired), squeeze=False,
+                             layout="constrained")
     for ax, task in zip(axes[0], tasks):
         for m, curve in summary["tasks"][task]["curves"].items():
             steps = sorted(curve)
@@ -172,6 +204,21 @@ def plot(summary: dict[str, Any], path: Path, title: str) -> None:
         ax.yaxis.set_minor_formatter(matplotlib.ticker.FormatStrFormatter("%.2f"))
         ax.grid(alpha=0.3)
     axes[0][0].legend(fontsize=8)
+    for ax, task in zip(axes[1] if paired else (), tasks):
+        for k, (m, rows) in enumerate(summary["tasks"][task].get("paired_curves", {}).items()):
+            steps, color = sorted(rows), f"C{summary['tasks'][task]['methods'].index(m)}"
+            ax.plot(steps, [rows[s]["value"] for s in steps], marker="o", ms=3, color=color,
+                    label=f"LaMo minus {LABELS.get(m, m)}")
+            ax.fill_between(steps, [rows[s]["low"] for s in steps], [rows[s]["high"] for s in steps],
+                            alpha=0.2, color=color)
+            for j, sd in enumerate(sorted({sd for r in rows.values() for sd in r["by_seed"]})):
+                pts = [(s, rows[s]["by_seed"][sd]) for s in steps if sd in rows[s]["by_seed"]]
+                ax.plot(*zip(*pts), lw=0.7, alpha=0.5, color=color, label="one seed" if k == j == 0 else None)
+        ax.axhline(0, color="k", lw=0.8)
+        ax.set(title=f"{task}: paired by seed (below 0: LaMo lower)", xlabel="training step",
+               ylabel="difference in held-out MSE")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
     fig.suptitle(title, fontsize=9)
     buf = io.BytesIO()
     fig.savefig(buf, dpi=120, bbox_inches="tight", format="png")

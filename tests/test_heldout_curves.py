@@ -70,9 +70,20 @@ def test_curves_finals_and_tests_match_a_direct_computation(hc, tmp_path):
     adj = np.maximum.accumulate([min(1.0, (len(ps) - k) * ps[i]) for k, i in enumerate(order)])
     for k, i in enumerate(order):
         assert comps[("lamo-no-pretrain", "dt-paper")[i]]["p_holm"] == pytest.approx(adj[k])
+    # paired curves: LaMo minus X on the seeds both logged at a step (hopper's seed 3 has no partner)
+    for task, t in out["tasks"].items():
+        for other in ("lamo-no-pretrain", "dt-paper"):
+            rows = t["paired_curves"][other]
+            assert sorted(rows) == [50, 100, 150]
+            for step, row in rows.items():
+                d = {s: _loss("lamo", task, s, step) - _loss(other, task, s, step) for s in range(3)}
+                assert row["by_seed"] == pytest.approx(d) and row["value"] == pytest.approx(np.mean(list(d.values())))
+                assert min(d.values()) - 1e-9 <= row["low"] <= row["value"] <= row["high"] <= max(d.values()) + 1e-9
+    assert "lamo" not in out["tasks"]["hopper"]["paired_curves"]
     hc.write_markdown(out, tmp_path / "h.md", "note")
     hc.plot(out, tmp_path / "h.png", "t")
     json.dumps(out, default=str)
+    assert "paired by seed" in (tmp_path / "h.md").read_text()
     assert "0.25" in (tmp_path / "h.md").read_text() and (tmp_path / "h.png").stat().st_size > 1000
 
 
