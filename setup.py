@@ -34,7 +34,8 @@ setup(
         # ray[tune] and submitit so that CI runs tests/test_sweep.py through every engine.
         # ... and ale-py + OpenCV (the atari extra) so that CI runs tests/test_atari.py, gymnasium-robotics test_kitchen.py.
         # ... and pdoc (pure Python, no torch of its own) for `make docs` and tests/test_api_docs.py.
-        "dev": ["pytest", "pytest-timeout", "tensorboard", "ray[tune]", "submitit", "ale-py>=0.9",
+        # ... and pytest-xdist: `make test` runs the suite's files on two workers (CONTRIBUTING.md).
+        "dev": ["pytest", "pytest-timeout", "pytest-xdist", "tensorboard", "ray[tune]", "submitit", "ale-py>=0.9",
                 "opencv-python-headless", "gymnasium-robotics", "pdoc"],
         # The Atari tasks (docs/atari.md): ale-py ships the ROMs; OpenCV does AtariPreprocessing's resize.
         "atari": ["ale-py>=0.9", "opencv-python-headless"],

@@ -1,3 +1,5 @@
+import atexit
+import json
 import os
 import shutil
 import tempfile
@@ -16,9 +18,14 @@ os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
 # these variables (restored to the session folder afterwards); module fixtures that generate
 # data once for several tests keep working (the session folder lives for the whole run).
 ROOT_VARS = ("MINARI_DATASETS_PATH", "TORCHRL_LAMO_CACHE")
-USER_ROOTS = sorted({Path(os.environ[v]).expanduser() for v in ROOT_VARS if os.environ.get(v)}
+# pytest-xdist workers inherit the controller's environment, in which these variables already point
+# at the controller's session folder: the user's own values are the ones the first process saw.
+_USER_VALUES = json.loads(os.environ.setdefault("TORCHRL_LAMO_TESTS_USER_ROOTS",
+                                                json.dumps({v: os.environ.get(v) for v in ROOT_VARS})))
+USER_ROOTS = sorted({Path(p).expanduser() for p in _USER_VALUES.values() if p}
                     | {Path.home() / ".minari" / "datasets", Path.home() / ".cache" / "torchrl_lamo"})
 SESSION_ROOT = Path(tempfile.mkdtemp(prefix="torchrl_lamo-tests-"))
+atexit.register(shutil.rmtree, SESSION_ROOT, ignore_errors=True)  # also the xdist controller's, which runs no test
 os.environ["MINARI_DATASETS_PATH"] = str(SESSION_ROOT / "minari")
 os.environ["TORCHRL_LAMO_CACHE"] = str(SESSION_ROOT / "cache")
 
@@ -89,7 +96,35 @@ SLOW_FILES = {
 }
 
 
+# `make test` runs whole files on two pytest-xdist workers (`-n 2 --dist loadfile`: a file's
+# module fixtures, such as the fault suite's job pool, are built once). Workers take files in
+# collection order, so the longest files go first and the two workers end together; the rest keep
+# pytest's order. Measured with `--durations=0` on the 2-core CI kind (CONTRIBUTING.md); a stale
+# order only costs time.
+LONGEST_FILES = (  # seconds alone, serial run of 2026-12-24 (CONTRIBUTING.md)
+    "test_faults_trainer.py",  # 112
+    "test_distributed.py",  # 94
+    "test_faults_datasets_os.py",  # 79
+    "test_faults_processes.py",  # 71
+    "test_sweep.py",  # 66
+    "test_examples.py",  # 61
+    "test_faults_divergence.py",  # 53
+    "test_faults_rundir.py",  # 45
+    "test_distributed_loss.py",  # 41
+    "test_backbones.py",  # 40
+    "test_online_baselines.py",  # 35
+    "test_online.py",  # 30
+)
+
+
+def pytest_configure(config):
+    if hasattr(config.option, "loadscopereorder"):  # xdist would reorder by test count instead
+        config.option.loadscopereorder = False
+
+
 def pytest_collection_modifyitems(config, items):
     for item in items:
         if item.path.name in SLOW_FILES:
             item.add_marker(pytest.mark.slow)
+    rank = {name: i for i, name in enumerate(LONGEST_FILES)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: pytest's order within

@@ -271,24 +271,37 @@ def _resume_to_end(c: Ctx, script: str, out: Path) -> Result:
 
 
 def job_signals(name: str, sigs: list):
-    """Interrupt one run at len(sigs) random points inside steps (each resumed), then finish it."""
+    """Interrupt one run at len(sigs) random points inside steps (each resumed), then finish it.
+
+    On a loaded machine the signal can go out after step ``k + 1`` was already logged (the step
+    measured before it was a slow one): such a point is kept as ``late`` (checked for what holds
+    wherever a signal lands) and its signal is tried again, at most twice in a job."""
     def job(c: Ctx):
         script, flags, steps, every = RUNS[name]
         rng = random.Random(f"{SEED}-signals-{name}")
-        out, start, points = c.tmp / "run", 0, []
-        for i, sig in enumerate(sigs):
-            k, frac = pick_step(rng, start, steps, every), rng.uniform(0.05, 0.9)
-            args = COMMON + flags + ["--out", out] if i == 0 else ["--resume", out, *RESUME]
+        out, start, points, todo, retries = c.tmp / "run", 0, [], list(sigs), 2
+        while todo:
+            sig = todo[0]
+            try:
+                k, frac = pick_step(rng, start, steps, every), rng.uniform(0.05, 0.9)
+            except IndexError:  # no step left to signal in
+                break
+            args = COMMON + flags + ["--out", out] if not points else ["--resume", out, *RESUME]
             watch = StepWatch(out)
             p = Proc(script, args, c.env, c.tmp)
             step_s = signal_inside_step(p, watch, k, frac, (sig,))
+            late = (watch.last() or 0) > k
             r = p.wait()
             stopped = results(out)["train"]["steps"] if (out / "results.json").exists() else None
             points.append(dict(signal=signal.Signals(sig).name, after_step=k, fraction=round(frac, 3),
-                               step_s=round(step_s, 3), stopped_at=stopped, result=r))
+                               step_s=round(step_s, 3), stopped_at=stopped, result=r, late=late))
             if r.rc != 128 + sig or stopped is None:
                 break
             start = stopped
+            if late and retries:
+                retries -= 1
+            else:
+                todo.pop(0)
         final = _resume_to_end(c, script, out)
         return dict(points=points, final=final, out=out)
     return job
@@ -580,21 +593,24 @@ def _get(jobs, name):
 
 def _points_text(points) -> str:
     return "; ".join(f"{p['signal']} at {p['fraction']:.2f} of step {p['after_step'] + 1} "
-                     f"(step {p['step_s'] * 1000:.0f} ms) -> stopped at {p['stopped_at']}, rc {p['result'].rc}"
-                     for p in points)
+                     f"(step {p['step_s'] * 1000:.0f} ms{', late' if p['late'] else ''}) "
+                     f"-> stopped at {p['stopped_at']}, rc {p['result'].rc}" for p in points)
 
 
 def _check_signal_points(job, name):
     _, _, steps, _ = RUNS[name]
     ctx = f"FAULTS_SEED={SEED} {name}: {_points_text(job['points'])}"
-    assert job["points"], ctx
+    assert any(not p["late"] for p in job["points"]), f"{ctx}: no signal landed inside a step"
     for p in job["points"]:
         r, sig = p["result"], signal.Signals[p["signal"]]
         assert r.rc == 128 + sig, f"{ctx}\n{r.describe()}"
+        assert "--resume" in r.lines[-1] and "Traceback" not in r.stderr, f"{ctx}\n{r.describe()}"
+        assert p["after_step"] < p["stopped_at"] < steps, f"{ctx}: stopped before the signal or never"
+        if p["late"]:  # wherever it landed: one line, the last complete checkpoint, and resume (below)
+            continue
         assert "finishing this step" in r.stdout, f"{ctx}\n{r.describe()}"
-        assert "checkpoint saved" in r.lines[-1] and "--resume" in r.lines[-1], f"{ctx}\n{r.describe()}"
-        assert "Traceback" not in r.stderr, f"{ctx}\n{r.describe()}"
-        assert p["after_step"] < p["stopped_at"] < steps, f"{ctx}: not stopped right after the signalled step"
+        assert "checkpoint saved" in r.lines[-1], f"{ctx}\n{r.describe()}"
+        assert p["stopped_at"] == p["after_step"] + 1, f"{ctx}: not stopped right after the signalled step"
     return ctx
 
 
@@ -604,7 +620,7 @@ def test_lamo_exact_resume_after_signals_at_random_points(jobs):
     run, each continued with --resume: the finished run equals the unbroken one."""
     job = _get(jobs, "signals_lamo")
     ctx = _check_signal_points(job, "lamo")
-    assert len(job["points"]) == 3, ctx
+    assert sum(not p["late"] for p in job["points"]) == 3 or any(p["late"] for p in job["points"]), ctx
     assert job["final"].rc == 0, f"{ctx}\n{job['final'].describe()}"
     diff = same_run(results(job["out"]), _get(jobs, "ref_lamo")[1])
     assert diff is None, f"{ctx}: {diff}"
