@@ -174,9 +174,11 @@ def wait_until(cond, proc: Proc, what: str, timeout: float = 180) -> None:
 
 
 def signal_inside_step(proc: Proc, watch: StepWatch, k: int, frac: float, sigs=(signal.SIGINT,),
-                       gap: float = 0.0) -> float:
+                       gap: float = 0.0) -> tuple[float, bool]:
     """Send ``sigs`` (``gap`` step-lengths apart) ``frac`` of a step after step ``k`` was logged:
-    inside step ``k + 1``. The step length is measured live (steps ``k - 1`` -> ``k``)."""
+    inside step ``k + 1``. The step length is measured live (steps ``k - 1`` -> ``k``). Returns it
+    and ``late``: step ``k + 1`` was already logged when the last signal went out (on a loaded
+    machine the measured step can be a slow one), so the signals may have landed elsewhere."""
     t_prev = watch.wait(k - 1, proc)
     t_k = watch.wait(k, proc)
     step_s = max(t_k - t_prev, 0.02)
@@ -185,7 +187,7 @@ def signal_inside_step(proc: Proc, watch: StepWatch, k: int, frac: float, sigs=(
         if i:
             time.sleep(gap * step_s)
         proc.send(sig)
-    return step_s
+    return step_s, (watch.last() or 0) > k
 
 
 def results(out: Path) -> dict:
@@ -289,8 +291,7 @@ def job_signals(name: str, sigs: list):
             args = COMMON + flags + ["--out", out] if not points else ["--resume", out, *RESUME]
             watch = StepWatch(out)
             p = Proc(script, args, c.env, c.tmp)
-            step_s = signal_inside_step(p, watch, k, frac, (sig,))
-            late = (watch.last() or 0) > k
+            step_s, late = signal_inside_step(p, watch, k, frac, (sig,))
             r = p.wait()
             stopped = results(out)["train"]["steps"] if (out / "results.json").exists() else None
             points.append(dict(signal=signal.Signals(sig).name, after_step=k, fraction=round(frac, 3),
@@ -323,31 +324,41 @@ def job_eval_signal(c: Ctx):
 
 
 def job_double_sigint(c: Ctx):
-    """Two SIGINTs inside one step after the step-12 evaluation: the second stops at once."""
+    """Two SIGINTs inside one step after the step-12 evaluation: the second stops at once. A try
+    whose signals a loaded machine delayed past the step is run again in a fresh folder (3 tries)."""
     script, flags, steps, every = RUNS["lamo"]
     rng = random.Random(f"{SEED}-double")
-    k, frac = pick_step(rng, every + 1, steps, every), rng.uniform(0.05, 0.4)
-    out = c.tmp / "run"
-    watch = StepWatch(out)
-    p = Proc(script, COMMON + flags + ["--out", out], c.env, c.tmp)
-    step_s = signal_inside_step(p, watch, k, frac, (signal.SIGINT, signal.SIGINT), gap=0.2)
-    r = p.wait()
+    for attempt in range(3):
+        k, frac = pick_step(rng, every + 1, steps, every), rng.uniform(0.05, 0.4)
+        out = c.tmp / f"run{attempt}"
+        watch = StepWatch(out)
+        p = Proc(script, COMMON + flags + ["--out", out], c.env, c.tmp)
+        step_s, late = signal_inside_step(p, watch, k, frac, (signal.SIGINT, signal.SIGINT), gap=0.2)
+        r = p.wait()
+        if not late:
+            break
     state = results(out)
-    return dict(k=k, frac=frac, step_s=step_s, result=r, state=state, final=_resume_to_end(c, script, out), out=out)
+    return dict(k=k, frac=frac, step_s=step_s, late=late, attempts=attempt + 1, result=r, state=state,
+                final=_resume_to_end(c, script, out), out=out)
 
 
 def job_kill9(c: Ctx):
-    """kill -9 inside a random step of a run that checkpoints every 3 steps, then --resume."""
+    """kill -9 inside a random step of a run that checkpoints every 3 steps, then --resume (a kill
+    that a loaded machine delayed past the step: again in a fresh folder, 3 tries)."""
     script, flags, steps, every = RUNS["lamo"]
     rng = random.Random(f"{SEED}-kill9")
-    k, frac = pick_step(rng, 2, steps, every, span=16), rng.uniform(0.05, 0.9)
-    out = c.tmp / "run"
-    watch = StepWatch(out)
-    p = Proc(script, COMMON + flags + ["--out", out, "--checkpoint-every", "3"], c.env, c.tmp)
-    step_s = signal_inside_step(p, watch, k, frac, (signal.SIGKILL,))
-    r = p.wait()
+    for attempt in range(3):
+        k, frac = pick_step(rng, 2, steps, every, span=16), rng.uniform(0.05, 0.9)
+        out = c.tmp / f"run{attempt}"
+        watch = StepWatch(out)
+        p = Proc(script, COMMON + flags + ["--out", out, "--checkpoint-every", "3"], c.env, c.tmp)
+        step_s, late = signal_inside_step(p, watch, k, frac, (signal.SIGKILL,))
+        r = p.wait()
+        if not late:
+            break
     state = results(out)
-    return dict(k=k, frac=frac, step_s=step_s, result=r, state=state, final=_resume_to_end(c, script, out), out=out)
+    return dict(k=k, frac=frac, step_s=step_s, late=late, attempts=attempt + 1, result=r, state=state,
+                final=_resume_to_end(c, script, out), out=out)
 
 
 def job_lock(c: Ctx):
@@ -659,7 +670,8 @@ def test_double_sigint_stops_at_once_and_resume_equals_unbroken(jobs):
     job = _get(jobs, "double")
     r, state = job["result"], job["state"]
     ctx = (f"FAULTS_SEED={SEED} SIGINT twice, at {job['frac']:.2f} and {job['frac'] + 0.2:.2f} of step "
-           f"{job['k'] + 1} ({job['step_s'] * 1000:.0f} ms)")
+           f"{job['k'] + 1} ({job['step_s'] * 1000:.0f} ms; try {job['attempts']})")
+    assert not job["late"], f"{ctx}: every try's signals landed after their step"
     assert r.rc == 130, f"{ctx}\n{r.describe()}"
     assert "finishing this step" in r.stdout and "stopped at once" in r.lines[-1], f"{ctx}\n{r.describe()}"
     assert "Traceback" not in r.stderr, f"{ctx}\n{r.describe()}"
@@ -674,7 +686,9 @@ def test_double_sigint_stops_at_once_and_resume_equals_unbroken(jobs):
 def test_kill9_then_resume_equals_unbroken(jobs):
     job = _get(jobs, "kill9")
     r, state = job["result"], job["state"]
-    ctx = f"FAULTS_SEED={SEED} kill -9 at {job['frac']:.2f} of step {job['k'] + 1} ({job['step_s'] * 1000:.0f} ms)"
+    ctx = (f"FAULTS_SEED={SEED} kill -9 at {job['frac']:.2f} of step {job['k'] + 1} ({job['step_s'] * 1000:.0f} ms; "
+           f"try {job['attempts']})")
+    assert not job["late"], f"{ctx}: every try's kill landed after its step"
     assert r.rc == -signal.SIGKILL, f"{ctx}\n{r.describe()}"
     saved = state["train"]["steps"]
     assert not state["finished"] and job["k"] - 3 <= saved <= job["k"] + 1 and (saved % 3 == 0 or saved % 12 == 0), \
