@@ -51,3 +51,13 @@ def test_readme_stays_a_guide():
     assert "pip install" in text and "## Install" in text
     for doc in ("docs/results.md", "docs/index.md", "docs/reliability.md"):
         assert doc in text and (README.parent / doc).exists(), doc
+
+
+def test_ci_runs_the_test_command_the_readme_prints():
+    """`.ci/run` is `make test`; its pytest line must be the one README.md and CONTRIBUTING.md print."""
+    root = README.parent
+    assert "make test" in (root / ".ci" / "run").read_text()
+    make = (root / "Makefile").read_text().split("\ntest:", 1)[1].split("\n\n", 1)[0]
+    (command,) = [ln.strip().replace("$(PYTHON)", "python") for ln in make.splitlines() if "pytest" in ln]
+    assert f"`{command}`" in README.read_text(), command
+    assert command in (root / "CONTRIBUTING.md").read_text(), command
