@@ -9,12 +9,11 @@
 #   python -m torchrl_lamo.datasets generate hopper-medium
 #   python -m torchrl_lamo.datasets generate walker2d-medium
 #
-# Cost (2-core AMD EPYC, two cells at once, one thread each): cpu_comparison's records give a median
-# script wall time per cell of ~1,180 s (Hopper) / ~890 s (Walker2d) for lamo, ~1,070 / ~1,010 s for
-# lamo-no-pretrain, ~230 / ~190 s for dt-paper. lamo-full's step is 1.39x lamo's and one held-out
-# evaluation costs 1.5-3.1% of the 250 steps before it (python benchmarks/heldout_cost.py, one thread,
-# same machine at load ~8: benchmarks/results/heldout_cost_cpu.json), so lamo-full is ~1,400 / ~1,150 s
-# a cell (estimated, not yet run). 48 cells, ~12 h of summed script time, ~6 h with two at once.
+# Cost (2-core AMD EPYC Zen 4, two cells at once, one thread each; seed 0, 2026-12-24): the sweep's
+# attempt time per cell 740 / 727 s (Hopper / Walker2d) for lamo, 715 / 800 s for lamo-no-pretrain, 850 /
+# 915 s for lamo-full, 107 / 97 s for dt-paper: ~4,950 s a seed summed, ~41 min a seed with two at once,
+# ~4 h for the 48 cells. (cpu_comparison's records, on a machine that was busier, gave ~1,180 / ~890 s
+# for lamo.) Run it in pieces; each run resumes the checkpointed cells:
 #   python -m torchrl_lamo.sweep benchmarks/grids/heldout_ablation.yaml --max-concurrent 2 --time-budget 3000
 name: heldout_ablation
 out: runs/sweeps/heldout_ablation
