@@ -99,8 +99,8 @@ SLOW_FILES = {
 # `make test` runs whole files on two pytest-xdist workers (`-n 2 --dist loadfile`: a file's
 # module fixtures, such as the fault suite's job pool, are built once). Workers take files in
 # collection order, so the longest files go first and the two workers end together; the rest keep
-# pytest's order. Measured with `--durations=0` on the 2-core CI kind (CONTRIBUTING.md); a stale
-# order only costs time.
+# pytest's order. The order is the per-file totals of a serial `--junitxml` run on the 2-core CI
+# kind (CONTRIBUTING.md); a stale order only costs time.
 LONGEST_FILES = (  # seconds alone, serial run of 2026-12-24 (CONTRIBUTING.md)
     "test_faults_trainer.py",  # 112
     "test_distributed.py",  # 94
