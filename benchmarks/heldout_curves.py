@@ -176,10 +176,15 @@ def write_markdown(summary: dict[str, Any], path: Path, note: str) -> None:
                              f"{_fmt(c['diff_high'])}] | {c['n_pairs']} | {_fmt(c['p'], '.3f')} | "
                              f"{_fmt(c.get('p_holm'), '.3f')} | {_fmt(c['p_min'], '.3f')} |")
         lines.append("")
+    comps = [c for t in summary["tasks"].values() for c in t["comparisons"]]
+    # Holm multiplies the smallest p by the number of comparisons, so this is the floor after correction.
+    holm_floor = min([min(1.0, len(comps) * c["p_min"]) for c in comps], default=1.0)
+    verdict = ("so no comparison here can reach p < 0.05 after Holm, whatever the losses; the intervals and "
+               "per-seed values are the evidence" if holm_floor >= 0.05 else "so a comparison can pass 0.05 here")
     lines += ["Tests: two-sided exact paired permutation test of the mean difference over the seeds both methods "
               "hold (`scipy.stats.permutation_test`, every sign flip), Holm-corrected over every comparison of "
-              "both tables. The smallest p that n pairs allow is 2 / 2^n: 0.25 at 3 seeds, so no comparison "
-              "here can be significant, whatever the losses; the intervals and per-seed values are the evidence.", ""]
+              f"both tables. The smallest p that n pairs allow is 2 / 2^n (0.25 at 3 seeds, 0.031 at 6); over "
+              f"{len(comps)} comparisons the smallest Holm p is {holm_floor:.3f}, {verdict}.", ""]
     atomic_write_bytes(path, "\n".join(lines).encode())
 
 

@@ -13,7 +13,8 @@
 # attempt time per cell 740 / 727 s (Hopper / Walker2d) for lamo, 715 / 800 s for lamo-no-pretrain, 850 /
 # 915 s for lamo-full, 107 / 97 s for dt-paper: ~4,950 s a seed summed, ~41 min a seed with two at once,
 # ~4 h for the 48 cells. (cpu_comparison's records, on a machine that was busier, gave ~1,180 / ~890 s
-# for lamo.) Run it in pieces; each run resumes the checkpointed cells:
+# for lamo; seeds 3-5, on a noisier host, took up to 1,150 s a cell.) All 48 cells are recorded (2026-12-24;
+# result in docs/results.md). Run it in pieces; each run resumes the checkpointed cells:
 #   python -m torchrl_lamo.sweep benchmarks/grids/heldout_ablation.yaml --max-concurrent 2 --time-budget 3000
 name: heldout_ablation
 out: runs/sweeps/heldout_ablation
